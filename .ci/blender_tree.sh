@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# Build (or reuse) a Debian 13 chroot with the real Blender binary (4.3, Python 3.13, numpy 2)
+# and run the Blender tests of this checkout inside it.
+#
+#   .ci/blender_tree.sh            build the tree if missing, then run tests/blender in it
+#   .ci/blender_tree.sh build      only build/refresh the tree
+#   TREE=/path .ci/blender_tree.sh override the tree location (default /work/blender-tree)
+set -euo pipefail
+TREE=${TREE:-/work/blender-tree}
+HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+MODE=${1:-test}
+
+build_tree() {
+    if [ -x "$TREE/usr/bin/blender" ] && [ -f "$TREE/.dels_deps_ok" ]; then
+        echo "[blender_tree] reusing $TREE"
+        return 0
+    fi
+    if [ ! -x "$TREE/usr/bin/blender" ]; then
+        command -v mmdebstrap >/dev/null || { apt-get update -q && apt-get install -y -q mmdebstrap; }
+        rm -rf "$TREE"
+        echo "[blender_tree] mmdebstrap trixie -> $TREE"
+        mmdebstrap --variant=apt --include=blender,python3-pip trixie "$TREE"
+    fi
+    mkdir -p "$TREE/etc/ssl/certs"
+    cp /etc/ssl/certs/ca-certificates.crt "$TREE/etc/ssl/certs/ca-certificates.crt"
+    [ -f /etc/pip.conf ] && cp /etc/pip.conf "$TREE/etc/pip.conf"
+    cp /etc/resolv.conf "$TREE/etc/resolv.conf" 2>/dev/null || true
+    chroot "$TREE" python3 -m pip install -q --break-system-packages \
+        torch opencv-python-headless pycolmap safetensors pytest
+    touch "$TREE/.dels_deps_ok"
+}
+
+mount_proc() {
+    mountpoint -q "$TREE/proc" || mount -t proc proc "$TREE/proc" || true
+    mountpoint -q "$TREE/dev" || mount --bind /dev "$TREE/dev" || true
+}
+
+umount_proc() {
+    mountpoint -q "$TREE/dev" && umount "$TREE/dev" || true
+    mountpoint -q "$TREE/proc" && umount "$TREE/proc" || true
+}
+
+run_tests() {
+    local dst="$TREE/root/checkout"
+    rm -rf "$dst"
+    mkdir -p "$dst"
+    # copy the checkout without caches, build outputs or the venv
+    tar -C "$HERE" --exclude=.git --exclude=__pycache__ --exclude='*.pyc' \
+        --exclude=.pytest_cache --exclude=build --exclude=dist -cf - . | tar -C "$dst" -xf -
+    mount_proc
+    trap umount_proc EXIT
+    chroot "$TREE" /usr/bin/env -i HOME=/root PATH=/usr/local/bin:/usr/bin:/bin \
+        LANG=C.UTF-8 DELS_TEST_TMP=/tmp/dels_tests \
+        sh -c "cd /root/checkout && blender -b --factory-startup --python-exit-code 1 \
+               --python tests/blender/run_in_blender.py -- ${DELS_TEST_ARGS:-}"
+}
+
+build_tree
+[ "$MODE" = build ] && exit 0
+run_tests

@@ -1,0 +1,51 @@
+"""Plain configuration dataclasses passed from the CLI / Blender properties into the core."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, asdict
+from typing import Optional
+
+
+@dataclass
+class SearchOptions:
+    """DELS search parameters (paper defaults)."""
+
+    k: int = 12                                  # partitions: inner 1..k-2, outer 0 and k-1
+    iterations: tuple[int, int, int] = (2, 2, 4)  # I_0, I_1, I_2 (full, half, quarter)
+    eps: tuple[float, float, float] = (0.5, 1.0, 2.0)  # ε_0, ε_1, ε_2 in pixels of that level
+    delta_init: float = 4.0                      # δ at the coarsest level, pixels of level 2
+
+
+ITERATION_PRESETS = {
+    "paper": (2, 2, 4),    # I_0, I_1, I_2 = 2, 2, 4 as in the paper
+    "fast": (1, 1, 3),     # the ablation's cheaper schedule
+    "thorough": (3, 3, 6),
+}
+
+
+@dataclass
+class FusionOptions:
+    """Per-view geometry-aware fusion and multi-view point fusion."""
+
+    omega: float = 0.2            # confidence threshold for the candidate set N_ω
+    eta: float = 0.01             # relative depth threshold for averaging candidates
+    beta: float = 0.1             # confidence filter for points
+    max_reproj_error: float = 1.0  # px, multi-view consistency
+    max_depth_error: float = 0.01  # relative, multi-view consistency
+    min_num_views: int = 2        # views (including the reference) that must agree for a fused point
+    fuse_all: bool = True         # build one multi-view cloud
+
+
+@dataclass
+class DelsConfig:
+    num_sources: int = 6
+    max_size: int = 640           # longest image side after downscaling (0 = keep)
+    device: str = "auto"          # auto | cpu | cuda
+    weights: Optional[str] = None  # None = the bundled weights
+    depth_hint: Optional[float] = None  # initial depth when the model has no sparse points
+    refs: Optional[list[str]] = None    # reference image names; None = all
+    threads: int = 0              # torch CPU threads (0 = torch default)
+    search: SearchOptions = field(default_factory=SearchOptions)
+    fusion: FusionOptions = field(default_factory=FusionOptions)
+
+    def to_dict(self) -> dict:
+        return asdict(self)

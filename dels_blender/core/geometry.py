@@ -1,0 +1,175 @@
+"""Epipolar geometry of a reference pixel's ray seen in a source camera (paper Sec. 3.1).
+
+Everything is per pixel and closed form. For a reference pixel x (homogeneous, pixel-centre
+convention) and the relative transform src_from_ref = (R, t), the point at depth d projects to
+
+    p(d) = (A_xy d + B_xy) / (A_z d + B_z),   A = K_s R K_r^-1 x,   B = K_s t.
+
+p(d) runs along a straight line from the vanishing point (d -> inf, A_xy / A_z) to the epipole
+(d -> 0, B_xy / B_z). The unit direction `dir` is oriented so that moving along it decreases depth
+(paper Eq. 1); it does not depend on d. A point on the line is described by its line coordinate
+t = dir . p; the epipolar residual of the paper is E = t - t0, t0 = dir . p(d0) for the initial
+depth d0. Depth from t (closed form):
+
+    d(t) = (t B_z - beta) / (alpha - t A_z),   alpha = dir . A_xy,  beta = dir . B_xy.
+
+Valid t lie strictly between t_lo (d -> inf, or -inf when the far part of the ray is behind the
+source) and t_hi (d -> 0, or +inf when the near part is behind the source); residuals are clamped
+into that interval so that depths stay positive and in front of the source camera.
+
+Shapes: B batch, H, W pixels. Tensors are float32 unless noted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+# Keep estimates this many pixels inside the valid part of the line (avoids d = 0 / d = inf).
+_T_MARGIN = 1e-3
+
+
+def scale_intrinsics(K: torch.Tensor, sx: float, sy: float | None = None) -> torch.Tensor:
+    """K for an image resized by (sx, sy); exact under the pixel-centre-at-0.5 convention.  K [..., 3, 3]."""
+    sy = sx if sy is None else sy
+    S = torch.tensor([[sx, 0, 0], [0, sy, 0], [0, 0, 1]], dtype=K.dtype, device=K.device)
+    return S @ K
+
+
+def pixel_grid(H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Pixel centres [H, W, 2] as (u, v) = (i + 0.5, j + 0.5)."""
+    v, u = torch.meshgrid(torch.arange(H, device=device, dtype=dtype) + 0.5,
+                          torch.arange(W, device=device, dtype=dtype) + 0.5, indexing="ij")
+    return torch.stack([u, v], dim=-1)
+
+
+@dataclass
+class EpipolarLines:
+    """Per-pixel epipolar lines of a reference view in one source view.
+
+    A, Bv: [B, 3, H, W]; dir: [B, 2, H, W] unit; p0: [B, 2, H, W] projection of d0;
+    G, den0, d0, E_lo, E_hi: [B, H, W]; valid: [B, H, W] bool (line well defined, d0 usable).
+    Conversions use the residual form, well conditioned even where t0 is far off the image:
+        E(d) = G (d - d0) / ((A_z d + B_z) den0),   d(E) = (G d0 + E den0 B_z) / (G - E den0 A_z)
+    with G = alpha B_z - beta A_z (< 0) and den0 = A_z d0 + B_z (> 0).
+    """
+
+    A: torch.Tensor
+    Bv: torch.Tensor
+    dir: torch.Tensor
+    p0: torch.Tensor
+    G: torch.Tensor
+    den0: torch.Tensor
+    d0: torch.Tensor
+    E_lo: torch.Tensor
+    E_hi: torch.Tensor
+    valid: torch.Tensor
+
+    @property
+    def shape(self):
+        return self.d0.shape
+
+    # --- conversions -------------------------------------------------------------------------
+    def clamp_residual(self, E: torch.Tensor) -> torch.Tensor:
+        """Keep E strictly inside the valid part of the line (depth > 0, in front of the source)."""
+        return torch.minimum(torch.maximum(E, self.E_lo + _T_MARGIN), self.E_hi - _T_MARGIN)
+
+    def _depth(self, E: torch.Tensor) -> torch.Tensor:
+        Az, Bz = self.A[:, 2], self.Bv[:, 2]
+        den = self.G - E * self.den0 * Az
+        den = torch.where(den.abs() < 1e-30, torch.full_like(den, -1e-30), den)
+        return (self.G * self.d0 + E * self.den0 * Bz) / den
+
+    def residual_to_depth(self, E: torch.Tensor) -> torch.Tensor:
+        return self._depth(self.clamp_residual(E))
+
+    def depth_to_residual(self, depth: torch.Tensor) -> torch.Tensor:
+        Az, Bz = self.A[:, 2], self.Bv[:, 2]
+        den = (Az * depth + Bz) * self.den0
+        den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+        return self.G * (depth - self.d0) / den
+
+    def residual_to_point(self, E: torch.Tensor) -> torch.Tensor:
+        """Source-image point p0 + dir * E, [B, 2, H, W] (pixel-centre convention)."""
+        return self.p0 + self.dir * E.unsqueeze(1)
+
+    def depth_interval(self, E: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """ΔD: the depth range covered by a partition of width δ centred at residual E."""
+        d_near = self.residual_to_depth(E + 0.5 * delta)  # moving along dir decreases depth
+        d_far = self.residual_to_depth(E - 0.5 * delta)
+        return (d_far - d_near).abs()
+
+
+def relative_pose(cam_from_world_ref: torch.Tensor, cam_from_world_src: torch.Tensor) -> torch.Tensor:
+    """src_from_ref [..., 4, 4]."""
+    return cam_from_world_src @ torch.linalg.inv(cam_from_world_ref)
+
+
+def epipolar_lines(K_ref: torch.Tensor, K_src: torch.Tensor, src_from_ref: torch.Tensor,
+                   H: int, W: int, depth0: torch.Tensor) -> EpipolarLines:
+    """Lines for every reference pixel.
+
+    K_ref, K_src: [B, 3, 3] at this resolution; src_from_ref: [B, 4, 4];
+    depth0: [B] or [B, H, W] initial depth (a constant per view in DELS).
+    """
+    B = K_ref.shape[0]
+    dev = K_ref.device
+    Kd = K_ref.double()
+    x = pixel_grid(H, W, dev, torch.float64)  # [H, W, 2]
+    xh = torch.cat([x, torch.ones_like(x[..., :1])], -1).reshape(-1, 3).T  # [3, HW]
+    R = src_from_ref[:, :3, :3].double()
+    t = src_from_ref[:, :3, 3].double()
+    M = K_src.double() @ R @ torch.linalg.inv(Kd)  # [B, 3, 3]
+    A = (M @ xh).reshape(B, 3, H, W)
+    Bv = (K_src.double() @ t.unsqueeze(-1)).reshape(B, 3, 1, 1).expand(B, 3, H, W)
+    # direction of increasing depth is A_xy B_z - A_z B_xy; we want decreasing depth
+    g = A[:, 2:3] * Bv[:, :2] - A[:, :2] * Bv[:, 2:3]  # [B, 2, H, W]
+    n = g.norm(dim=1, keepdim=True)
+    dir_ = g / n.clamp_min(1e-30)
+    alpha = (dir_ * A[:, :2]).sum(1)
+    beta = (dir_ * Bv[:, :2]).sum(1)
+    Az, Bz = A[:, 2], Bv[:, 2]
+    inf = torch.full_like(alpha, float("inf"))
+    # relative size of the direction vector tells degenerate lines (ray through the source centre)
+    scale = A[:, :2].norm(dim=1) * Bv[:, :3].norm(dim=1) + 1e-30
+    valid = (n[:, 0] / scale > 1e-9) & ((Az > 0) | (Bz > 0))
+    d0 = depth0.double()
+    if d0.dim() == 1:
+        d0 = d0.view(B, 1, 1).expand(B, H, W)
+    # d0 must be in front of the source: A_z d0 + B_z > 0; otherwise take a valid depth
+    den0 = Az * d0 + Bz
+    d_lim = -Bz / torch.where(Az.abs() < 1e-300, torch.full_like(Az, 1e-300), Az)
+    d0_fixed = torch.where(Az > 0, torch.maximum(d0, 2.0 * d_lim), 0.5 * d_lim)
+    d0 = torch.where(den0 > 0, d0, d0_fixed)
+    valid = valid & (d0 > 0) & torch.isfinite(d0)
+    d0 = torch.where(valid, d0, torch.ones_like(d0))
+    den0 = Az * d0 + Bz
+    G = alpha * Bz - beta * Az
+    # E at d -> inf (lower end) and d -> 0 (upper end) when those ends are in front of the source
+    E_lo = torch.where(Az > 0, G / (Az * den0).clamp_min(1e-300), -inf)
+    E_hi = torch.where(Bz > 0, -G * d0 / (Bz * den0).clamp_min(1e-300), inf)
+    p0 = (A[:, :2] * d0.unsqueeze(1) + Bv[:, :2]) / den0.unsqueeze(1)
+    p0 = torch.where(valid.unsqueeze(1), p0, torch.zeros_like(p0))
+    f = torch.float32
+    return EpipolarLines(A=A.to(f), Bv=Bv.to(f).contiguous(), dir=dir_.to(f), p0=p0.to(f), G=G.to(f),
+                         den0=den0.to(f), d0=d0.to(f), E_lo=E_lo.to(f), E_hi=E_hi.to(f), valid=valid)
+
+
+def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Camera-frame points [B, 3, H, W] from depth [B, H, W] and K [B, 3, 3]."""
+    B, H, W = depth.shape
+    x = pixel_grid(H, W, depth.device, depth.dtype)
+    xh = torch.cat([x, torch.ones_like(x[..., :1])], -1).reshape(-1, 3).T
+    rays = (torch.linalg.inv(K) @ xh).reshape(B, 3, H, W)
+    return rays * depth.unsqueeze(1)
+
+
+def project(points_cam: torch.Tensor, K: torch.Tensor, src_from_ref: torch.Tensor):
+    """Project reference-camera points [B, 3, H, W] into a source: (uv [B, 2, H, W], z [B, H, W])."""
+    B, _, H, W = points_cam.shape
+    P = points_cam.reshape(B, 3, -1)
+    Xs = src_from_ref[:, :3, :3] @ P + src_from_ref[:, :3, 3:]
+    uvw = K @ Xs
+    z = uvw[:, 2]
+    uv = uvw[:, :2] / z.unsqueeze(1).clamp_min(1e-12)
+    return uv.reshape(B, 2, H, W), z.reshape(B, H, W)

@@ -1,0 +1,159 @@
+"""reconstruct(scene, config, progress, cancel) -> ReconstructionResult: the whole DELS-MVS job."""
+from __future__ import annotations
+
+import logging
+import resource
+import time
+import warnings
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from .config import DelsConfig
+from .errors import DelsError
+from .estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
+from .fusion import fuse_candidates, fuse_views, view_points
+from .initial_depth import initial_depth
+from .io.images import prepare_view
+from .models import DelsNet
+from .results import ReconstructionResult, ViewResult
+from .scene import Scene, View
+from .view_selection import select_sources
+from .weights_io import load_weights
+
+log = logging.getLogger("dels_blender")
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise DelsError("device 'cuda' was asked for but torch sees no CUDA device; use --device cpu")
+    if name not in ("cpu", "cuda"):
+        raise DelsError(f"unknown device '{name}' (auto, cpu or cuda)")
+    return torch.device(name)
+
+
+def _peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+
+
+def _image_tensor(view: View, device) -> torch.Tensor:
+    return torch.from_numpy(view.image).to(device).permute(2, 0, 1)[None].float() / 255.0
+
+
+def reconstruct(scene: Scene, config: DelsConfig,
+                progress: Optional[Callable[[float, str], None]] = None,
+                cancel: Optional[Callable[[], bool]] = None,
+                model: Optional[DelsNet] = None) -> ReconstructionResult:
+    """Depth and confidence per reference view, fused per view and into one cloud.
+
+    Raises DelsError on bad input and errors.Cancelled when cancel() turns True (checked every
+    search iteration). progress(fraction, message) is called from the calling thread.
+    """
+    t_start = time.time()
+    if not scene.views:
+        raise DelsError("the scene has no views")
+    names = scene.names()
+    refs = list(config.refs) if config.refs else names
+    unknown = [r for r in refs if r not in names]
+    if unknown:
+        raise DelsError(f"reference image(s) not in the model: {', '.join(unknown[:5])}")
+    if config.num_sources < 1:
+        raise DelsError("num_sources must be at least 1")
+    device = resolve_device(config.device)
+    if config.threads and device.type == "cpu":
+        torch.set_num_threads(int(config.threads))
+    net = model if model is not None else load_weights(config.weights, device)
+    net = net.to(device).eval()
+    opts = config.search
+    report = progress or (lambda f, m: None)
+
+    # which views each reference needs; select first so that all inputs are checked before work
+    plan: list[tuple[str, list[str], float]] = []
+    for r in refs:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            srcs = select_sources(scene, r, config.num_sources)
+        for w in caught:
+            log.warning(str(w.message))
+        if not srcs:
+            raise DelsError(f"reference '{r}' has no usable source view (need overlapping cameras)")
+        d0 = initial_depth(scene.view(r), scene, config.depth_hint)
+        plan.append((r, srcs, d0))
+    needed = sorted({r for r, _, _ in plan} | {s for _, ss, _ in plan for s in ss}, key=names.index)
+    prepared: dict[str, View] = {}
+    for n in needed:
+        prepared[n] = prepare_view(scene.view(n), config.max_size)
+
+    iters_per_pair = sum(opts.iterations[j] for j in LEVELS)
+    total = sum(len(ss) for _, ss, _ in plan) * iters_per_pair
+    done = [0]
+
+    def on_iteration(level, i):
+        done[0] += 1
+        report(done[0] / max(total, 1), msg[0])
+
+    msg = [""]
+    feats: dict[str, ViewFeatures] = {}
+    results: list[ViewResult] = []
+    with torch.no_grad():
+        for vi, (r, srcs, d0) in enumerate(plan):
+            t0 = time.time()
+            ref = prepared[r]
+            H, W = ref.height, ref.width
+            # features of views no longer needed are dropped to bound memory
+            still = {r} | set(srcs) | {n for _, ss, _ in plan[vi + 1:] for n in ss} | {p[0] for p in plan[vi + 1:]}
+            for n in list(feats):
+                if n not in still:
+                    del feats[n]
+            for n in [r] + srcs:
+                if n not in feats:
+                    feats[n] = ViewFeatures.compute(net, _image_tensor(prepared[n], device))
+            Kr = torch.as_tensor(ref.K, dtype=torch.float64, device=device)[None]
+            Tr = torch.as_tensor(ref.cam_from_world, dtype=torch.float64, device=device)[None]
+            cand_d, cand_c, cand_dd, cand_v = [], [], [], []
+            for si, s in enumerate(srcs):
+                msg[0] = f"view {vi + 1}/{len(plan)} {r}: source {si + 1}/{len(srcs)}"
+                src = prepared[s]
+                Ks = torch.as_tensor(src.K, dtype=torch.float64, device=device)[None]
+                Ts = torch.as_tensor(src.cam_from_world, dtype=torch.float64, device=device)[None]
+                lines = level_lines(Kr, Ks, Tr, Ts, (H, W), torch.tensor([d0], dtype=torch.float64, device=device))
+                res, conf = estimate_depth(net, feats[r], feats[s], lines, opts, cancel=cancel,
+                                           on_iteration=on_iteration)
+                cand_d.append(res.depth[0])
+                cand_c.append(conf[0])
+                cand_dd.append(res.delta_depth[0])
+                cand_v.append(res.valid[0])
+            fd, fc = fuse_candidates(torch.stack(cand_d), torch.stack(cand_c), torch.stack(cand_dd),
+                                     torch.stack(cand_v), config.fusion.omega, config.fusion.eta)
+            fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
+            depth = fd.float().cpu().numpy()
+            confm = fc.float().cpu().numpy()
+            pts = view_points(depth, confm, ref.image, ref.K, ref.cam_from_world)
+            results.append(ViewResult(r, depth, confm, ref.K.copy(), ref.cam_from_world.copy(), ref.image,
+                                      list(srcs), time.time() - t0, pts))
+            log.info("%s: %.1f s, %d points", r, time.time() - t0, len(pts))
+    feats.clear()
+    fused = None
+    if config.fusion.fuse_all and len(results) > 1:
+        report(1.0, "fusing views")
+        fused, _ = fuse_views([dict(depth=v.depth, confidence=v.confidence, image=v.image, K=v.K,
+                                    cam_from_world=v.cam_from_world) for v in results], config.fusion)
+    elif results:
+        fused = results[0].points
+    summary = dict(
+        config=config.to_dict(), device=str(device), refs=[v.name for v in results],
+        sources={v.name: v.sources for v in results},
+        initial_depth={r: d0 for r, _, d0 in plan},
+        seconds_per_view={v.name: round(v.seconds, 3) for v in results},
+        seconds_total=round(time.time() - t_start, 3),
+        peak_rss_gb=round(_peak_rss_gb(), 3),
+        peak_cuda_gb=round(torch.cuda.max_memory_allocated() / 1024 ** 3, 3) if device.type == "cuda" else None,
+        points_per_view={v.name: len(v.points) for v in results},
+        fused_points=len(fused) if fused is not None else 0,
+        resolution={v.name: [int(v.depth.shape[1]), int(v.depth.shape[0])] for v in results},
+    )
+    from .results import PointCloud
+    return ReconstructionResult(results, fused if fused is not None else PointCloud.empty(), summary)

@@ -1,0 +1,158 @@
+"""The DELS iterative, coarse-to-fine epipolar line search (paper Sec. 3.2). No learning inside.
+
+The classifier is an argument: ER-Net at inference and in training, an oracle in tests.
+    classify(level, lines, E, delta) -> logits [B, K, H, W]
+The search runs levels 2 -> 1 -> 0 (quarter, half, full resolution) with I_j iterations. Per pixel:
+    inner set 1..k-2 centred on the current estimate, outer 0 and k-1 beyond the borders
+    O_L = -(k-2)/2 δ, O_R = (k-2)/2 δ;  e = O_L + (l - 1) δ + δ/2   (Eq. 5)
+    δ <- max(δ/2, ε_j) after an inner partition, unchanged after an outer one   (Eq. 6)
+    a pixel stops at this level when it chose an inner partition with δ already at ε_j.
+Between levels E and δ are upsampled (nearest) and doubled, since pixel units double.
+Choice where the paper is open: δ carries over between levels (doubled) instead of being reset,
+so the paper's δ = 4 px at level 2 with ε = 2, 1, 0.5 px gives 4 -> 2 | 4 -> 2 -> 1 | 2 -> 1 -> 0.5.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+
+from .config import SearchOptions
+from .errors import Cancelled
+from .geometry import EpipolarLines
+
+Classifier = Callable[[int, EpipolarLines, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def partition_labels(e_rel: torch.Tensor, delta: torch.Tensor, k: int) -> torch.Tensor:
+    """Ground-truth partition of a relative residual (paper's Iverson-bracket sum), int64 [B, H, W]."""
+    o_left = -(k - 2) / 2 * delta
+    l = torch.floor((e_rel - o_left) / delta) + 1
+    return l.clamp(0, k - 1).long()
+
+
+def partition_shift(label: torch.Tensor, delta: torch.Tensor, k: int) -> torch.Tensor:
+    """Relative residual e of Eq. 5 for a chosen partition."""
+    o_left = -(k - 2) / 2 * delta
+    return o_left + (label.to(delta.dtype) - 1) * delta + 0.5 * delta
+
+
+def entropy(prob: torch.Tensor) -> torch.Tensor:
+    """Pixel-wise entropy of partition probabilities [B, K, H, W] -> [B, H, W]."""
+    return -(prob * torch.log(prob.clamp_min(1e-12))).sum(1)
+
+
+@dataclass
+class IterationRecord:
+    """What training needs of one iteration: the logits and the state they were computed from."""
+
+    level: int
+    logits: torch.Tensor      # [B, K, H, W]
+    E_prev: torch.Tensor      # [B, H, W] residual before this iteration (detached)
+    delta: torch.Tensor       # [B, H, W] partition width used
+    active: torch.Tensor      # [B, H, W] bool, pixels still searching
+
+
+@dataclass
+class SearchResult:
+    """Final state at the last level searched.
+
+    E, delta (width of the final partition), depth, delta_depth (ΔD), entropy (C̃, summed over
+    levels), last_outer: [B, H, W].
+    """
+
+    level: int
+    E: torch.Tensor
+    delta: torch.Tensor
+    depth: torch.Tensor
+    delta_depth: torch.Tensor
+    entropy: torch.Tensor
+    last_outer: torch.Tensor
+    valid: torch.Tensor
+    records: list[IterationRecord] = field(default_factory=list)
+
+
+def _up(x: torch.Tensor, size) -> torch.Tensor:
+    return F.interpolate(x.unsqueeze(1).float(), size=size, mode="nearest")[:, 0]
+
+
+def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: SearchOptions,
+                levels: Sequence[int] = (2, 1, 0), record: bool = False,
+                cancel: Optional[Callable[[], bool]] = None,
+                on_iteration: Optional[Callable[[int, int], None]] = None) -> SearchResult:
+    """Run DELS. lines[j] are the epipolar lines at level j (index 0 = full resolution)."""
+    k = opts.k
+    max_entropy = math.log(k)
+    E = delta = None
+    ent_sum = None
+    last_outer = None
+    records: list[IterationRecord] = []
+    for n_level, j in enumerate(levels):
+        L = lines[j]
+        size = L.shape[-2:]
+        if E is None:
+            E = torch.zeros_like(L.d0)
+            delta = torch.full_like(L.d0, opts.delta_init * 2.0 ** (j - 2))
+        else:
+            E = _up(E, size) * 2.0
+            delta = _up(delta, size) * 2.0
+            ent_sum = _up(ent_sum, size)
+            last_outer = _up(last_outer, size) > 0.5
+        E = L.clamp_residual(E)
+        eps = opts.eps[j]
+        delta = delta.clamp_min(eps)
+        active = L.valid.clone()
+        delta_last = delta.clone()
+        ent_level = torch.zeros_like(L.d0)
+        n_it = opts.iterations[j]
+        level_outer = torch.zeros_like(L.valid)
+        for i in range(n_it):
+            if cancel is not None and cancel():
+                raise Cancelled()
+            logits = classify(j, L, E, delta)
+            with torch.no_grad():
+                prob = torch.softmax(logits.detach().float(), 1)
+                label = prob.argmax(1)
+                ent_level += entropy(prob) / n_it
+                if record:
+                    records.append(IterationRecord(j, logits, E.detach().clone(), delta.clone(), active.clone()))
+                inner = (label >= 1) & (label <= k - 2)
+                e = partition_shift(label, delta, k)
+                E = torch.where(active, L.clamp_residual(E + e), E)
+                stop = active & inner & (delta <= eps * (1 + 1e-6))
+                level_outer = torch.where(active, ~inner, level_outer)
+                delta_last = torch.where(active, delta, delta_last)
+                delta = torch.where(active & inner, (delta * 0.5).clamp_min(eps), delta)
+                active = active & ~stop
+            if on_iteration is not None:
+                on_iteration(j, i)
+        ent_sum = ent_level if ent_sum is None else ent_sum + ent_level
+        last_outer = level_outer
+    L = lines[levels[-1]]
+    with torch.no_grad():
+        depth = L.residual_to_depth(E)
+        # ΔD of the final partition: the width it was chosen at, not the halved next one
+        ddepth = L.depth_interval(E, delta_last)
+        valid = L.valid & torch.isfinite(depth) & (depth > 0)
+        depth = torch.where(valid, depth, torch.zeros_like(depth))
+        ent = torch.where(last_outer, torch.full_like(ent_sum, max_entropy * len(levels)), ent_sum)
+    return SearchResult(levels[-1], E, delta_last, depth, ddepth, ent, last_outer, valid, records)
+
+
+def oracle_classifier(gt_depth: Sequence[Optional[torch.Tensor]], k: int) -> Classifier:
+    """A classifier that answers the true partition (tests, upper bounds).
+
+    gt_depth[j]: [B, H, W] true depth at level j (0 = unknown: answers the middle partition).
+    """
+
+    def classify(level: int, L: EpipolarLines, E: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        d = gt_depth[level]
+        E_gt = L.depth_to_residual(d.clamp_min(1e-12))
+        label = partition_labels(E_gt - E, delta, k)
+        label = torch.where(d > 0, label, torch.full_like(label, k // 2))
+        return F.one_hot(label, k).permute(0, 3, 1, 2).float() * 20.0
+
+    return classify

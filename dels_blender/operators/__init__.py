@@ -1,0 +1,16 @@
+"""bpy operators: import cameras, solve from photos, reconstruct, depth previews."""
+import bpy
+
+from . import cameras, preview, reconstruct
+
+classes = (*cameras.classes, reconstruct.DELS_OT_reconstruct, *preview.classes)
+
+
+def register():
+    for c in classes:
+        bpy.utils.register_class(c)
+
+
+def unregister():
+    for c in reversed(classes):
+        bpy.utils.unregister_class(c)

@@ -1,0 +1,86 @@
+"""Scene settings (DELS_PG_settings at Scene.dels_settings), turned once into the core's config."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
+
+from .core.config import ITERATION_PRESETS, DelsConfig, FusionOptions, SearchOptions
+
+_PRESET_TEXT = {"paper": "Paper (2, 2, 4)", "fast": "Fast", "thorough": "Thorough"}
+
+
+_PRESET_ITEMS = [(k, _PRESET_TEXT.get(k, k.title()), f"Search iterations I0, I1, I2 = {v}")
+                 for k, v in ITERATION_PRESETS.items()]
+
+
+class DELS_PG_settings(bpy.types.PropertyGroup):
+    num_sources: IntProperty(
+        name="Sources", default=6, min=1, max=32,
+        description="Source views matched against each reference")
+    max_size: IntProperty(
+        name="Max Image Size", default=640, min=0, max=16384, subtype="PIXEL",
+        description="Photos are scaled down so that their longest side is at most this (0: keep)")
+    iterations: EnumProperty(
+        name="Iterations", items=_PRESET_ITEMS,
+        default="paper" if "paper" in ITERATION_PRESETS else _PRESET_ITEMS[0][0],
+        description="How many DELS search iterations run at each pyramid level")
+    beta: FloatProperty(
+        name="Confidence Filter (β)", default=0.1, min=0.0, max=1.0,
+        description="Depth with a confidence below this is dropped")
+    output: EnumProperty(
+        name="Output",
+        items=[("POINTS", "Points", "A coloured point object per reference camera"),
+               ("MESH", "Mesh", "A textured mesh per reference camera"),
+               ("BOTH", "Both", "Points and mesh")],
+        default="POINTS")
+    fuse_all: BoolProperty(
+        name="Fuse All Views", default=True,
+        description="Also build one multi-view consistent point cloud from all references")
+    device: EnumProperty(
+        name="Device",
+        items=[("PREFS", "Preferences", "Use the device chosen in the add-on preferences"),
+               ("auto", "Auto", "CUDA when available, else CPU"),
+               ("cpu", "CPU", ""), ("cuda", "CUDA", "")],
+        default="PREFS", description="Where the network runs")
+    use_all_cameras: BoolProperty(
+        name="All Cameras", default=False,
+        description="Reconstruct every camera with a photo, not only the selected ones")
+    max_rel_jump: FloatProperty(
+        name="Cut Jumps", default=0.05, min=0.0, max=1.0, subtype="FACTOR",
+        description="Mesh triangles whose corner depths differ by more than this (relative) are cut")
+    point_size: FloatProperty(
+        name="Point Size", default=1.0, min=0.01, max=100.0,
+        description="Point radius in pixels of the reference view (scaled by depth)")
+
+    def to_config(self, prefs=None, refs=None) -> DelsConfig:
+        """The core config for these settings (and the add-on preferences, when given)."""
+        device = self.device
+        if device == "PREFS":
+            device = prefs.device if prefs is not None else "auto"
+        weights = (bpy.path.abspath(prefs.weights_path) if prefs is not None and prefs.weights_path
+                   else None)
+        return DelsConfig(
+            num_sources=self.num_sources,
+            max_size=self.max_size,
+            device=device,
+            weights=weights,
+            refs=list(refs) if refs is not None else None,
+            threads=prefs.threads if prefs is not None else 0,
+            search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations])),
+            fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all),
+        )
+
+
+classes = (DELS_PG_settings,)
+
+
+def register():
+    for c in classes:
+        bpy.utils.register_class(c)
+    bpy.types.Scene.dels_settings = bpy.props.PointerProperty(type=DELS_PG_settings)
+
+
+def unregister():
+    del bpy.types.Scene.dels_settings
+    for c in reversed(classes):
+        bpy.utils.unregister_class(c)

@@ -1,0 +1,111 @@
+"""Initial constant depth: sparse depth range, hint, MVSNet depth line, optical-axes point."""
+import dataclasses
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from dels_blender.core.errors import DelsError
+from dels_blender.core.initial_depth import axes_closest_point, initial_depth
+from dels_blender.core.io.colmap import read_colmap
+from dels_blender.core.scene import Scene, View
+
+TEMPLE_BOX = (np.array([-0.073568, 0.021728, -0.012445]), np.array([0.028855, 0.181892, 0.062736]))
+
+
+def _load(shared_data, name):
+    root = shared_data(name)
+    return root, read_colmap(os.path.join(root, "sparse"), os.path.join(root, "images"))
+
+
+def _strip_points(scene):
+    return Scene([dataclasses.replace(v, points3D=np.zeros((0, 3)),
+                                      point_ids=np.zeros(0, np.int64)) for v in scene.views])
+
+
+def _gt(root, view):
+    g = cv2.imread(os.path.join(root, "depth_gt", view.name), cv2.IMREAD_UNCHANGED)
+    g = g.astype(np.float64) / 1000.0
+    return g[g > 0]
+
+
+def test_sun3d_mean_of_sparse_range(shared_data):
+    root, scene = _load(shared_data, "sun3d_room")
+    for v in scene.views[::5]:
+        d = v.point_depths()
+        assert len(d) and np.all(d > 0)
+        z = initial_depth(v, scene, depth_hint=100.0)   # points win over the hint
+        assert z == pytest.approx(0.5 * (d.min() + d.max()))
+        g = _gt(root, v)
+        assert g.min() <= z <= g.max()
+
+
+def test_points_behind_the_camera_are_ignored(shared_data):
+    _, scene = _load(shared_data, "sun3d_room")
+    v = scene.views[0]
+    d = v.point_depths()
+    behind = v.projection_center() - 3.0 * v.viewing_direction()
+    w = dataclasses.replace(v, points3D=np.vstack([v.points3D, behind]),
+                            point_ids=np.r_[v.point_ids, 10 ** 9])
+    assert initial_depth(w, scene) == pytest.approx(0.5 * (d.min() + d.max()))
+
+
+def test_temple_cameras_only(shared_data):
+    _, scene = _load(shared_data, "middlebury_temple_ring")
+    centre = 0.5 * (TEMPLE_BOX[0] + TEMPLE_BOX[1])
+    X = axes_closest_point(scene.views)
+    assert np.all(X > TEMPLE_BOX[0] - 0.02) and np.all(X < TEMPLE_BOX[1] + 0.02)
+    for v in scene.views:
+        z = initial_depth(v, scene)
+        assert abs(z - 0.56) < 0.3 * 0.56
+        assert z == pytest.approx((v.R @ centre + v.t)[2], rel=0.05)
+    assert initial_depth(scene.views[0], scene, depth_hint=0.7) == 0.7
+
+
+def test_sun3d_without_points_uses_the_axes_point(shared_data):
+    root, scene = _load(shared_data, "sun3d_room")
+    bare = _strip_points(scene)
+    for v in bare.views[::5]:
+        z = initial_depth(v, bare)
+        g = _gt(root, v)
+        assert g.min() <= z <= g.max()
+        assert 0.7 < z / np.median(g) < 1.6
+
+
+def test_hint_and_depth_range():
+    v = View(name="a", K=np.eye(3), cam_from_world=np.eye(4), width=8, height=8,
+             depth_range=(425.0, 935.0))
+    scene = Scene([v])
+    assert initial_depth(v, scene) == 680.0
+    assert initial_depth(v, scene, depth_hint=500.0) == 500.0
+    with pytest.raises(DelsError, match="positive"):
+        initial_depth(dataclasses.replace(v, depth_range=None), scene, depth_hint=-1.0)
+    with pytest.raises(DelsError, match="single camera"):
+        initial_depth(dataclasses.replace(v, depth_range=None), scene)
+
+
+def _cam(centre, direction, name):
+    z = np.asarray(direction, float)
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ np.asarray(centre, float)
+    return View(name=name, K=np.eye(3), cam_from_world=T, width=8, height=8)
+
+
+def test_degenerate_axes_raise():
+    parallel = Scene([_cam([x, 0, 0], [0, 0, 1], f"c{x}") for x in (0.0, 0.5, 1.0)])
+    with pytest.raises(DelsError, match="parallel"):
+        initial_depth(parallel.views[0], parallel)
+    # the axes meet at (0, 0, -1): behind camera a, 1.41 in front of camera b
+    a = _cam([0, 0, 0], [0, 0, 1], "a")
+    b = _cam([1, 0, 0], [-1, 0, -1], "b")
+    scene = Scene([a, b])
+    np.testing.assert_allclose(axes_closest_point(scene.views), [0, 0, -1], atol=1e-12)
+    with pytest.raises(DelsError, match="behind"):
+        initial_depth(a, scene)
+    assert initial_depth(b, scene) == pytest.approx(np.sqrt(2))

@@ -1,0 +1,77 @@
+"""Training pairs from synthetic scenes: reference + source images, cameras, ground-truth depth per
+level and the mask of pixels whose true point is visible in the source."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def level_depths(depth: torch.Tensor) -> list[torch.Tensor]:
+    """Ground truth [B, H, W] at levels 0, 1, 2. A coarse pixel takes the depth of its block when the
+    block is smooth (max/min < 1.03) and 0 (unknown) across depth edges."""
+    out = [depth]
+    d = depth.unsqueeze(1)
+    for j in (1, 2):
+        s = 2 ** j
+        big = torch.where(d > 0, d, torch.full_like(d, 1e30))
+        mn = -F.max_pool2d(-big, s)
+        mx = F.max_pool2d(d, s)
+        mean = F.avg_pool2d(d, s)
+        ok = (mn < 1e29) & (mx <= mn * 1.03)
+        out.append(torch.where(ok, mean, torch.zeros_like(mean))[:, 0])
+    return out
+
+
+def visibility(depth_ref: np.ndarray, K_ref: np.ndarray, T_ref: np.ndarray,
+               depth_src: np.ndarray, K_src: np.ndarray, T_src: np.ndarray, tol: float = 0.01) -> np.ndarray:
+    """[H, W] bool: the reference pixel's true point lands inside the source and is not occluded."""
+    H, W = depth_ref.shape
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    rays = np.linalg.inv(K_ref) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    P = rays * depth_ref.ravel()
+    rel = T_src @ np.linalg.inv(T_ref)
+    Q = rel[:3, :3] @ P + rel[:3, 3:]
+    z = Q[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (K_src @ Q)[:2] / z
+    Hs, Ws = depth_src.shape
+    ui = np.floor(uv[0]).astype(np.int64)
+    vi = np.floor(uv[1]).astype(np.int64)
+    inside = (z > 0) & (ui >= 0) & (ui < Ws) & (vi >= 0) & (vi < Hs) & (depth_ref.ravel() > 0)
+    ds = np.zeros(H * W)
+    ds[inside] = depth_src[vi[inside], ui[inside]]
+    vis = inside & (np.abs(ds - z) <= tol * np.maximum(z, 1e-12))
+    return vis.reshape(H, W)
+
+
+def make_batch(samples: list[dict], device) -> dict:
+    """Stack pairs (dicts of numpy arrays) into tensors on device."""
+    def t(key, dtype=torch.float32):
+        return torch.as_tensor(np.stack([s[key] for s in samples]), dtype=dtype, device=device)
+    return dict(
+        ref=t("ref_image").permute(0, 3, 1, 2) / 255.0,
+        src=t("src_image").permute(0, 3, 1, 2) / 255.0,
+        K_ref=t("K_ref", torch.float64), K_src=t("K_src", torch.float64),
+        T_ref=t("T_ref", torch.float64), T_src=t("T_src", torch.float64),
+        depth=t("depth"), visible=t("visible", torch.bool), depth0=t("depth0", torch.float64),
+    )
+
+
+def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None) -> dict:
+    """A random (reference, source) pair of one scene and a random constant initial depth.
+
+    views: sequence with .image [H,W,3] uint8, .depth [H,W], .K, .cam_from_world.
+    """
+    n = len(views)
+    r = 0 if ref_index is None else ref_index
+    s = int(rng.integers(1, n)) if r == 0 else int(rng.choice([i for i in range(n) if i != r]))
+    vr, vs = views[r], views[s]
+    vis = visibility(vr.depth, vr.K, vr.cam_from_world, vs.depth, vs.K, vs.cam_from_world)
+    d = vr.depth[vr.depth > 0]
+    lo, hi = (float(d.min()), float(d.max())) if d.size else (1.0, 2.0)
+    # a random constant start inside a widened depth range, as the paper trains
+    d0 = float(np.exp(rng.uniform(np.log(lo * 0.7), np.log(hi * 1.4))))
+    return dict(ref_image=vr.image, src_image=vs.image, K_ref=vr.K, K_src=vs.K,
+                T_ref=vr.cam_from_world, T_src=vs.cam_from_world, depth=vr.depth.astype(np.float32),
+                visible=vis, depth0=d0)

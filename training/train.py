@@ -1,0 +1,261 @@
+"""Train ER-Net (and C-Net) on synthetic scenes; resumable from the committed checkpoint.
+
+    python -m training.train --minutes 60            # continue from the committed checkpoint
+    python -m training.train --fresh --steps 100     # start over (random weights)
+
+As in the paper: ADAM, batch of (reference, random source) pairs with a random constant initial
+depth, cross-entropy of every DELS iteration against the ground-truth partition (Iverson-bracket
+formula), no gradient through the previous iteration, levels trained progressively (2, then 2+1,
+then all). C-Net: BCE against |p_gt - p| < γ = 0.6 px on the detached entropy map; it is trained
+beside ER-Net from stage 3 on (its input is detached, so it cannot affect ER-Net), and alone at
+the end (`--cnet-only`), as the paper trains it after ER-Net.
+
+The shipped weights go to dels_blender/core/weights/dels_mvs.safetensors; the optimiser state and
+step counter to training/checkpoint/train_state.pt beside them (not shipped in the add-on).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dels_blender.core.config import SearchOptions
+from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
+from dels_blender.core.models import DelsNet, ModelConfig
+from dels_blender.core.search import partition_labels
+from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights
+
+from .pairs import level_depths, make_batch, sample_pair
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+STATE = os.path.join(HERE, "checkpoint", "train_state.pt")
+LOG = os.path.join(HERE, "logs", "train.jsonl")
+GAMMA = 0.6  # px, C-Net ground truth
+
+# progressive levels: (first step of the stage, levels searched)
+STAGES = ((0, (2,)), (1500, (2, 1)), (3000, (2, 1, 0)))
+
+
+def stage_levels(step: int) -> tuple[int, ...]:
+    lv = STAGES[0][1]
+    for start, levels in STAGES:
+        if step >= start:
+            lv = levels
+    return lv
+
+
+class ScenePool:
+    """A pool of synthetic scenes refreshed a few at a time: generation is cheaper than a step but
+    not free, so each scene is reused for several steps (different sources and start depths)."""
+
+    def __init__(self, size: int, seed0: int, width: int, height: int, views: int):
+        from . import synth
+        self.synth = synth
+        self.size, self.width, self.height, self.views = size, width, height, views
+        self.next_seed = seed0
+        self.scenes = [self._make() for _ in range(size)]
+
+    def _make(self):
+        s = self.synth.make_scene(self.next_seed, num_views=self.views, width=self.width, height=self.height)
+        self.next_seed += 1
+        return s
+
+    def refresh(self, n: int, rng: np.random.Generator):
+        for _ in range(n):
+            self.scenes[int(rng.integers(len(self.scenes)))] = self._make()
+
+    def pairs(self, n: int, rng: np.random.Generator) -> list[dict]:
+        out = []
+        for _ in range(n):
+            sc = self.scenes[int(rng.integers(len(self.scenes)))]
+            out.append(sample_pair(sc.views, rng))
+        return out
+
+
+def er_loss(records, lines, gt_levels, visible_levels, k: int):
+    """Sum over iterations of the mean CE against the ground-truth partition; also accuracy."""
+    total, n_terms, correct, count = 0.0, 0, 0.0, 0.0
+    for rec in records:
+        L = lines[rec.level]
+        d = gt_levels[rec.level]
+        E_gt = L.depth_to_residual(d.clamp_min(1e-12))
+        m = (d > 0) & visible_levels[rec.level] & L.valid & torch.isfinite(E_gt)
+        if m.sum() == 0:
+            continue
+        label = partition_labels(E_gt - rec.E_prev, rec.delta, k)
+        ce = F.cross_entropy(rec.logits, label, reduction="none")
+        total = total + (ce * m).sum() / m.sum()
+        n_terms += 1
+        with torch.no_grad():
+            correct += float(((rec.logits.argmax(1) == label) & m).sum())
+            count += float(m.sum())
+    return total, (correct / max(count, 1.0))
+
+
+def visible_at_levels(visible: torch.Tensor) -> list[torch.Tensor]:
+    v = visible.float().unsqueeze(1)
+    return [visible, F.avg_pool2d(v, 2)[:, 0] > 0.99, F.avg_pool2d(v, 4)[:, 0] > 0.99]
+
+
+def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er: bool, train_c: bool):
+    """One optimisation step's losses (not yet backpropagated) and metrics."""
+    B, _, H, W = batch["ref"].shape
+    both = torch.cat([batch["ref"], batch["src"]], 0)
+    with torch.set_grad_enabled(train_er):
+        feats = net.fpn(both)
+    from dels_blender.core.models import ERNet
+    ref = ViewFeatures([ERNet.pyramid(f[:B]) for f in feats])
+    src = ViewFeatures([ERNet.pyramid(f[B:]) for f in feats])
+    lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W), batch["depth0"], levels)
+    gt = level_depths(batch["depth"])
+    vis = visible_at_levels(batch["visible"])
+    with torch.set_grad_enabled(train_er):
+        res, conf = estimate_depth(net, ref, src, lines, opts, levels=levels, record=train_er)
+    out = {}
+    loss = torch.zeros((), device=both.device)
+    if train_er:
+        l_er, acc = er_loss(res.records, lines, gt, vis, opts.k)
+        loss = loss + l_er
+        out["er_loss"] = float(l_er)
+        out["acc"] = acc
+    j = res.level
+    L = lines[j]
+    E_gt = L.depth_to_residual(gt[j].clamp_min(1e-12))
+    m = (gt[j] > 0) & L.valid & torch.isfinite(E_gt)
+    err = (res.E - E_gt).abs()
+    if j == 0 and train_c:
+        c_gt = (err < GAMMA).float()
+        conf_t = net.cnet(res.entropy.detach().unsqueeze(1))[:, 0]
+        l_c = (F.binary_cross_entropy(conf_t.clamp(1e-6, 1 - 1e-6), c_gt, reduction="none") * m).sum() / m.sum().clamp_min(1)
+        loss = loss + l_c
+        out["c_loss"] = float(l_c)
+    with torch.no_grad():
+        mv = m & vis[j]
+        out["epi<1px"] = float(((err < 2.0 ** -j) & mv).sum() / mv.sum().clamp_min(1))  # 1 px of level 0
+        rel = (res.depth - gt[j]).abs() / gt[j].clamp_min(1e-12)
+        out["rel<2%"] = float(((rel < 0.02) & mv).sum() / mv.sum().clamp_min(1))
+    return loss, out
+
+
+def load_or_init(fresh: bool, device, lr: float):
+    if not fresh and os.path.isfile(BUNDLED):
+        net = load_weights(BUNDLED, device)
+    else:
+        torch.manual_seed(0)
+        net = DelsNet(ModelConfig()).to(device)
+    opt_er = torch.optim.Adam([p for n, p in net.named_parameters() if not n.startswith("cnet.")], lr=lr)
+    opt_c = torch.optim.Adam(net.cnet.parameters(), lr=lr)
+    state = {"step": 0, "cnet_step": 0, "seconds": 0.0, "samples": 0, "next_seed": 0}
+    if not fresh and os.path.isfile(STATE):
+        st = torch.load(STATE, map_location=device, weights_only=True)
+        opt_er.load_state_dict(st["opt_er"])
+        opt_c.load_state_dict(st["opt_c"])
+        state.update({k: st[k] for k in state if k in st})
+        for g in opt_er.param_groups + opt_c.param_groups:
+            g["lr"] = lr
+    return net, opt_er, opt_c, state
+
+
+def save_all(net, opt_er, opt_c, state, info: dict):
+    os.makedirs(os.path.dirname(STATE), exist_ok=True)
+    save_weights(net, BUNDLED, info)
+    tmp = STATE + ".tmp"
+    torch.save({"opt_er": opt_er.state_dict(), "opt_c": opt_c.state_dict(), **state}, tmp)
+    os.replace(tmp, STATE)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--minutes", type=float, default=0, help="stop after this wall time (0 = use --steps)")
+    ap.add_argument("--steps", type=int, default=0, help="steps to run in this call")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--width", type=int, default=160)
+    ap.add_argument("--height", type=int, default=128)
+    ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--pool", type=int, default=64)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--fresh", action="store_true", help="start from random weights")
+    ap.add_argument("--cnet-only", action="store_true", help="freeze ER-Net, train C-Net alone")
+    ap.add_argument("--save-every", type=int, default=100)
+    args = ap.parse_args(argv)
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    net, opt_er, opt_c, state = load_or_init(args.fresh, device, args.lr)
+    net.train()
+    opts = SearchOptions()
+    rng = np.random.default_rng(state["step"] * 7919 + 17)
+    pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views)
+    os.makedirs(os.path.dirname(LOG), exist_ok=True)
+    t_start = time.time()
+    done = 0
+    hist: list[dict] = []
+    while True:
+        if args.minutes and time.time() - t_start > args.minutes * 60:
+            break
+        if args.steps and done >= args.steps:
+            break
+        if not args.minutes and not args.steps:
+            break
+        t0 = time.time()
+        step = state["step"]
+        levels = stage_levels(step) if not args.cnet_only else LEVELS
+        train_er = not args.cnet_only
+        train_c = levels[-1] == 0
+        batch = make_batch(pool.pairs(args.batch, rng), device)
+        loss, m = train_step(net, batch, opts, levels, train_er, train_c)
+        opt_er.zero_grad(set_to_none=True)
+        opt_c.zero_grad(set_to_none=True)
+        if loss.requires_grad:
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            if train_er:
+                opt_er.step()
+            if train_c:
+                opt_c.step()
+        pool.refresh(1, rng)
+        state["next_seed"] = pool.next_seed
+        if train_er:
+            state["step"] += 1
+        if train_c:
+            state["cnet_step"] += 1
+        state["samples"] += args.batch
+        dt = time.time() - t0
+        state["seconds"] += dt
+        done += 1
+        m.update(step=state["step"], cnet_step=state["cnet_step"], levels=list(levels), sec=round(dt, 2))
+        hist.append(m)
+        if done % 10 == 0:
+            keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%"]
+            avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
+                   if any(k in h for h in hist[-10:])}
+            line = dict(step=state["step"], cnet_step=state["cnet_step"], levels=list(levels),
+                        sec_per_step=round(float(np.mean([h["sec"] for h in hist[-10:]])), 2),
+                        hours=round(state["seconds"] / 3600, 3), **avg)
+            print(json.dumps(line), flush=True)
+            with open(LOG, "a") as f:
+                f.write(json.dumps(line) + "\n")
+        if done % args.save_every == 0:
+            save_all(net, opt_er, opt_c, state, info=_info(state, device))
+    save_all(net, opt_er, opt_c, state, info=_info(state, device))
+    print(f"saved step {state['step']} ({state['seconds'] / 3600:.2f} h of training in all)")
+
+
+def _info(state: dict, device) -> dict:
+    return {"er_steps": state["step"], "cnet_steps": state["cnet_step"], "samples": state["samples"],
+            "train_hours": round(state["seconds"] / 3600, 3), "device_last": str(device),
+            "data": "training.synth (procedural scenes)"}
+
+
+if __name__ == "__main__":
+    sys.exit(main())
