@@ -1,5 +1,4 @@
 """Add-on preferences: dependency status and install, device, weights file, CPU threads."""
-from __future__ import annotations
 
 import os
 import sys
@@ -115,8 +114,11 @@ class DELS_OT_install_dependencies(bpy.types.Operator):
         def work():
             import subprocess
             try:
-                subprocess.run([sys.executable, "-m", "ensurepip", "--upgrade"],
-                               capture_output=True, timeout=600)
+                import importlib.util
+                if importlib.util.find_spec("pip") is None:
+                    _install["lines"].append("Installing pip...")
+                    subprocess.run([sys.executable, "-m", "ensurepip", "--upgrade"],
+                                   capture_output=True, timeout=600)
                 proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                         text=True, bufsize=1)
                 tail = []

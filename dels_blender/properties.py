@@ -1,5 +1,4 @@
 """Scene settings (DELS_PG_settings at Scene.dels_settings), turned once into the core's config."""
-from __future__ import annotations
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty

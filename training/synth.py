@@ -26,6 +26,13 @@ finally scaled by a log-uniform factor so that the reference depths span anythin
 
 Seeds: training uses seeds in `TRAIN_SEEDS` (0 .. 9 999 999); the held-out validation split is
 `VALIDATION_SEEDS` (10 000 000 and up), which training must never use.
+
+API: `make_scene(seed, num_views, width, height, ...) -> SynthScene`, `iter_scenes(seed0, n,
+split=None|"train"|"val")`, `write_scene_colmap(scene, out_dir)`, `contact_sheet(scene)`.
+
+CLI:
+    python -m training.synth --out DIR --seed 3 --views 5 --width 640 --height 480 --preview
+    python -m training.synth --bench 30 --width 160 --height 128      # seconds per scene
 """
 from __future__ import annotations
 
@@ -62,6 +69,8 @@ class SynthView:
     image: [H, W, 3] uint8 RGB.  depth: [H, W] float32, z in the camera (metres).
     K: [3, 3] float64, pixel-centre convention (first pixel centre at (0.5, 0.5)).
     cam_from_world: [4, 4] float64, OpenCV axes.
+    sky: [H, W] bool, True where the pixel sees the sky dome (a real, view-consistent surface,
+      but far: its depth may exceed the scene's depth range).
     """
 
     name: str
@@ -69,6 +78,7 @@ class SynthView:
     depth: np.ndarray
     K: np.ndarray
     cam_from_world: np.ndarray
+    sky: Optional[np.ndarray] = None  # [H, W] bool: pixels on the far sky dome (outdoor scenes)
 
     @property
     def width(self) -> int:
@@ -80,7 +90,7 @@ class SynthView:
 
     @property
     def world_from_cam(self) -> np.ndarray:
-        return np.linalg.inv(self.cam_from_world)
+        return _inv_T(self.cam_from_world)
 
     def projection_center(self) -> np.ndarray:
         R, t = self.cam_from_world[:3, :3], self.cam_from_world[:3, 3]
@@ -153,6 +163,23 @@ class SynthScene:
 def _normalize(v: np.ndarray, axis: int = -1) -> np.ndarray:
     n = np.linalg.norm(v, axis=axis, keepdims=True)
     return v / np.maximum(n, 1e-300)
+
+
+def _inv_K(K: np.ndarray) -> np.ndarray:
+    """Inverse of an upper-triangular intrinsics matrix (closed form: no LAPACK call)."""
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    return np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)],
+                     [0.0, 1 / fy, -cy / fy],
+                     [0.0, 0.0, 1.0]])
+
+
+def _inv_T(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid [4, 4] transform."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -256,7 +283,7 @@ class _PerspectiveRays:
         v = np.arange(height) + 0.5
         uu, vv = np.meshgrid(u, v)
         pix = np.stack([uu, vv, np.ones_like(uu)], -1)
-        dc = pix @ np.linalg.inv(K).T
+        dc = pix @ _inv_K(K).T
         dc = dc / dc[..., 2:3]
         self.d = dc @ self.R  # world directions, [H, W, 3]
         self.o = self.C[None, :]
@@ -266,12 +293,6 @@ class _PerspectiveRays:
     def rays(self, reg):
         y0, y1, x0, x1 = reg
         return self.o, self.d[y0:y1, x0:x1].reshape(-1, 3)
-
-    def rays_at(self, flat_idx):
-        return self.o, self.d.reshape(-1, 3)[flat_idx]
-
-    def footprint(self, t: np.ndarray) -> np.ndarray:
-        return t / self.pix_per_z
 
     def project(self, pts: np.ndarray):
         pc = pts @ self.R.T + self.t
@@ -478,6 +499,21 @@ def _make_texture(rng: np.random.Generator, size: int, kind: str) -> np.ndarray:
         c = _random_colors(rng, 1)[0]
         tex = np.tile(tile, (T // p, T // p, 1)) * c * 1.5
         return tex.astype(np.float32)
+    if kind == "sky":  # blue, overcast or sunset sky with clouds (emissive, no jitter)
+        u = rng.random()
+        if u < 0.65:
+            base = np.array([0.25, 0.45, 0.95]) * np.exp(rng.normal(0, 0.12, 3))
+        elif u < 0.85:
+            base = np.full(3, rng.uniform(0.5, 0.85)) * np.exp(rng.normal(0, 0.04, 3))
+        else:
+            base = np.array([1.0, 0.55, 0.3]) * np.exp(rng.normal(0, 0.12, 3))
+        n = _value_noise(rng, T, 5, int(rng.choice([2, 4])), 1, rng.uniform(0.45, 0.65))[..., 0]
+        n = (n - n.min()) / max(n.max() - n.min(), 1e-6)
+        th = rng.uniform(0.3, 0.8)
+        c = np.clip((n - th) / rng.uniform(0.1, 0.35), 0, 1)[..., None]
+        cloud = np.full(3, rng.uniform(0.75, 1.0)) * (0.8 + 0.2 * n[..., None])
+        tex = base * (1 - c) + cloud * c
+        return np.clip(tex, 0.02, 1.0).astype(np.float32)
     if kind == "blobs":
         c = _random_colors(rng, 1)[0]
         tex = np.empty((T, T, 3), np.float32)
@@ -548,17 +584,19 @@ def _sample_mip(mips: list, x: np.ndarray, y: np.ndarray, lod: np.ndarray) -> np
     L = len(mips)
     lod = np.clip(lod, 0, L - 1)
     l0 = np.floor(lod).astype(np.int32)
-    f = (lod - l0).astype(np.float32)
-    l1 = np.minimum(l0 + 1, L - 1)
-    out = np.zeros((len(x), 3), np.float32)
-    for lv in np.unique(np.concatenate([l0, l1])):
-        w = np.where(l0 == lv, 1 - f, 0) + np.where(l1 == lv, f, 0)
-        sel = np.nonzero(w > 1e-4)[0]
-        if len(sel) == 0:
-            continue
+    if L == 1:
+        return _sample_level(mips[0], xm - 0.5, ym - 0.5)
+    out = np.empty((len(x), 3), np.float32)
+    for lv in np.unique(l0):
+        sel = np.nonzero(l0 == lv)[0]
+        xs, ys = xm[sel], ym[sel]
         s = 2.0 ** lv
-        samp = _sample_level(mips[lv], xm[sel] / s - 0.5, ym[sel] / s - 0.5)
-        out[sel] += w[sel, None] * samp
+        a = _sample_level(mips[lv], xs / s - 0.5, ys / s - 0.5)
+        if lv + 1 < L:
+            b = _sample_level(mips[lv + 1], xs / (2 * s) - 0.5, ys / (2 * s) - 0.5)
+            f = (lod[sel] - lv).astype(np.float32)[:, None]
+            a = a + f * (b - a)
+        out[sel] = a
     return out
 
 
@@ -670,7 +708,8 @@ class _Rect(_Prim):
         self.infinite = infinite
         if infinite:
             self.background = True
-        if lattice is not None:
+            self.kind = "ground"
+        elif lattice is not None:
             self.kind = "fence"
         elif shape == "disc":
             self.kind = "disc"
@@ -774,7 +813,7 @@ class _Sphere(_Prim):
             one = np.ones(len(p))
             q = _normalize(p)
             k = 1.0 / (0.3 + np.abs(q[:, 2]))
-            return -n, [(one, q[:, 0] * k * self.s[0] * 0.3, q[:, 1] * k * self.s[1] * 0.3)], None
+            return -n, [(one, q[:, 0] * k * self.s[0], q[:, 1] * k * self.s[1])], None
         return n, self._triplanar(p, n), None
 
 
@@ -890,7 +929,7 @@ class _HeightField(_Prim):
 
     GRID = 257
 
-    def _hg(self, x, y):
+    def _hg(self, x, y, keep32=False):
         """Bilinear interpolation of the height grid at local (x, y)."""
         k = (self.GRID - 1) / 2.0
         X = ((np.asarray(x) + 1) * k).astype(np.float32)
@@ -905,7 +944,8 @@ class _HeightField(_Prim):
         my[:M] = Y.ravel()
         out = cv2.remap(self.grid, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return out.ravel()[:M].reshape(shp).astype(np.float64)
+        out = out.ravel()[:M].reshape(shp)
+        return out if keep32 else out.astype(np.float64)
 
     def _h(self, x, y, grad=False):
         g = np.zeros_like(x)
@@ -944,10 +984,12 @@ class _HeightField(_Prim):
         oc, dc, a, b = o[cand], d[cand], tmin[cand], tmax[cand]
         S = self.steps
         ts = a[:, None] + (b - a)[:, None] * np.linspace(0, 1, S + 1)[None, :]
-        px = oc[:, 0:1] + ts * dc[:, 0:1]
-        py = oc[:, 1:2] + ts * dc[:, 1:2]
-        pz = oc[:, 2:3] + ts * dc[:, 2:3]
-        f = pz - self._hg(px, py)
+        ts = ts.astype(np.float32)
+        oc32, dc32 = oc.astype(np.float32), dc.astype(np.float32)
+        px = oc32[:, 0:1] + ts * dc32[:, 0:1]
+        py = oc32[:, 1:2] + ts * dc32[:, 1:2]
+        pz = oc32[:, 2:3] + ts * dc32[:, 2:3]
+        f = pz - self._hg(px, py, keep32=True)
         sgn = f > 0
         change = sgn[:, 1:] != sgn[:, :-1]
         has = change.any(1)
@@ -955,9 +997,9 @@ class _HeightField(_Prim):
         rows = np.nonzero(has)[0]
         if len(rows) == 0:
             return t_out, None
-        lo = ts[rows, idx[rows]]
-        hi = ts[rows, idx[rows] + 1]
-        flo = f[rows, idx[rows]]
+        lo = ts[rows, idx[rows]].astype(np.float64)
+        hi = ts[rows, idx[rows] + 1].astype(np.float64)
+        flo = f[rows, idx[rows]].astype(np.float64)
         o2, d2 = oc[rows], dc[rows]
         for _ in range(12):
             mid = 0.5 * (lo + hi)
@@ -1171,81 +1213,151 @@ def _shadow_factor(sm: dict, p: np.ndarray, n: np.ndarray) -> np.ndarray:
     return lit
 
 
-def _shade(bundle, world: _World, zbuf, idbuf, auxbuf) -> np.ndarray:
-    """Linear radiance [H, W, 3] float32."""
-    H, W = bundle.H, bundle.W
-    out = np.zeros((H * W, 3), np.float32)
-    ids = idbuf.ravel()
-    order = np.argsort(ids, kind="stable")
+def _shade(world: _World, parts: list) -> list:
+    """Linear radiance [H, W, 3] float32 of each (perspective rays, zbuf, ids, aux) in `parts`.
+
+    All views are shaded together (the per-object work is then paid once). Per object: surface
+    normal (facing the viewer) and mip-mapped albedo; then the lighting of all pixels at once
+    (functions of the 3D point and normal only, except the specular term).
+    """
+    sizes = [b.H * b.W for b, _, _, _ in parts]
+    N = sum(sizes)
+    ids = np.concatenate([i.ravel() for _, _, i, _ in parts])
+    order = np.argsort(ids.astype(np.int16), kind="stable")  # radix sort
     counts = np.bincount(ids + 1, minlength=len(world.prims) + 1)
     starts = np.concatenate([[0], np.cumsum(counts)])
-    zflat = zbuf.ravel()
-    aflat = auxbuf.ravel()
-    dnorm = bundle.dnorm.ravel()
+    t_all = np.concatenate([z.ravel() for _, z, _, _ in parts])
+    aflat = np.concatenate([a.ravel() for _, _, _, a in parts])
+    dnorm = np.concatenate([b.dnorm.ravel() for b, _, _, _ in parts])
+    inv_f = np.concatenate([np.full(n, 1.0 / b.pix_per_z) for (b, _, _, _), n in zip(parts, sizes)])
+    hit = ids >= 0
+    t_all = np.where(hit, t_all, 0.0)
+    d_all = np.concatenate([b.d.reshape(-1, 3) for b, _, _, _ in parts])
+    o_all = np.concatenate([np.broadcast_to(b.o.reshape(-1, 3)[:1], (n, 3)) for (b, _, _, _), n in zip(parts, sizes)])
+    p_all = o_all + t_all[:, None] * d_all
+    dh_all = (d_all / dnorm[:, None]).astype(np.float32)
+    n_all = np.zeros((N, 3), np.float32)
+    alb_all = np.zeros((N, 3), np.float32)
+    spec_s = np.zeros(N, np.float32)
+    spec_e = np.ones(N, np.float32)
+    emis = np.zeros(N, bool)
     for k, prim in enumerate(world.prims):
         idx = order[starts[k + 1]:starts[k + 2]]
         if len(idx) == 0:
             continue
-        t = zflat[idx]
-        o, d = bundle.rays_at(idx)
-        p = o + t[:, None] * d
+        t = t_all[idx]
+        p = p_all[idx]
         pl = (p - prim.c) @ prim.Ainv.T
         nl, uvsets, mat_idx = prim.surface(pl, aflat[idx])
         n = _normalize(nl @ prim.Ainv)
-        dh = d / dnorm[idx, None]
-        cosv = (n * dh).sum(1)
-        n = n * -np.sign(cosv + 1e-30)[:, None]  # face the viewer
-        cosv = np.abs(cosv)
-        foot = bundle.footprint(t) * dnorm[idx] / np.maximum(cosv, 0.15)
+        cosv = (n * dh_all[idx]).sum(1)
+        n *= -np.sign(cosv + 1e-30)[:, None]  # face the viewer
+        n_all[idx] = n
+        # texel footprint: the geometric mean of the along- and across-slope footprints
+        foot = t * inv_f[idx] * dnorm[idx] / np.sqrt(np.maximum(np.abs(cosv), 0.02))
         mats = prim.materials
-        mat_ids = np.zeros(len(idx), int) if mat_idx is None else mat_idx
-        for mi in np.unique(mat_ids):
-            sel = np.nonzero(mat_ids == mi)[0]
-            m = mats[int(mi)]
-            mips = world.textures[m.tex]
-            lod = np.log2(np.maximum(foot[sel] * m.scale, 1e-6))
-            alb = np.zeros((len(sel), 3), np.float32)
-            for w, u, v in uvsets:
-                w = w[sel]
-                s2 = np.nonzero(w > 1e-3)[0]
-                if len(s2) == 0:
-                    continue
-                uu, vv = u[sel][s2], v[sel][s2]
-                x = (m.rot[0, 0] * uu + m.rot[0, 1] * vv) * m.scale + m.offset[0]
-                y = (m.rot[1, 0] * uu + m.rot[1, 1] * vv) * m.scale + m.offset[1]
-                alb[s2] += w[s2, None] * _sample_mip(mips, x, y, lod[s2])
-            alb *= m.tint
-            if m.emissive:
-                out[idx[sel]] = alb
-                continue
-            ns, ps = n[sel], p[sel]
-            light = world.ambient[None, :] * (0.75 + 0.25 * ns[:, 2:3])
-            spec = np.zeros((len(sel), 3))
-            for li, (ldir, lcol, shadowed) in enumerate(world.dir_lights):
-                c = np.clip(ns @ ldir, 0, None)
-                vis = 1.0
-                if shadowed and world.shadow is not None:
-                    vis = _shadow_factor(world.shadow, ps, ns) * (c > 0)
-                light = light + (c * vis)[:, None] * lcol[None, :]
-                if m.spec > 0:
-                    h = _normalize(ldir[None, :] - dh[sel])
-                    spec += ((np.clip((ns * h).sum(1), 0, None) ** m.shin) * vis * (c > 0))[:, None] * lcol
-            for lpos, lcol, lr in world.point_lights:
-                dv = lpos[None, :] - ps
-                dist2 = (dv * dv).sum(1)
-                ldv = dv / np.sqrt(dist2)[:, None]
-                c = np.clip((ns * ldv).sum(1), 0, None) / (1 + dist2 / (lr * lr))
-                light = light + c[:, None] * lcol[None, :]
-            out[idx[sel]] = alb * light + m.spec * spec
-    return out.reshape(H, W, 3)
+        groups = [(0, None)] if mat_idx is None else [(int(mi), np.nonzero(mat_idx == mi)[0])
+                                                      for mi in np.unique(mat_idx)]
+        nset = len(uvsets)
+        for mi, sel in groups:
+            m = mats[mi]
+            if sel is None:
+                w = [uv[0] for uv in uvsets]
+                us = [uv[1] for uv in uvsets]
+                vs = [uv[2] for uv in uvsets]
+                f, gidx = foot, idx
+            else:
+                w = [uv[0][sel] for uv in uvsets]
+                us = [uv[1][sel] for uv in uvsets]
+                vs = [uv[2][sel] for uv in uvsets]
+                f, gidx = foot[sel], idx[sel]
+            uu = np.concatenate(us) if nset > 1 else us[0]
+            vv = np.concatenate(vs) if nset > 1 else vs[0]
+            x = (m.rot[0, 0] * uu + m.rot[0, 1] * vv) * m.scale + m.offset[0]
+            y = (m.rot[1, 0] * uu + m.rot[1, 1] * vv) * m.scale + m.offset[1]
+            lod = np.log2(np.maximum(f * m.scale, 1e-6))
+            if nset > 1:
+                lod = np.tile(lod, nset)
+            samp = _sample_mip(world.textures[m.tex], x, y, lod)
+            if nset > 1:
+                samp = samp.reshape(nset, -1, 3)
+                alb = (np.stack(w)[..., None].astype(np.float32) * samp).sum(0)
+            else:
+                alb = samp
+            alb = alb * m.tint
+            if m.emissive:  # sky: brighter towards the horizon
+                q = _normalize(p_all[gidx] - prim.c)
+                alb = alb * (1.25 - 0.45 * np.clip(q[:, 2], 0, 1))[:, None].astype(np.float32)
+                emis[gidx] = True
+            alb_all[gidx] = alb
+            if m.spec > 0:
+                spec_s[gidx] = m.spec
+                spec_e[gidx] = m.shin
+    lit = hit & ~emis
+    li = np.nonzero(lit)[0]
+    n, p, dh = n_all[li], p_all[li].astype(np.float32), dh_all[li]
+    light = world.ambient[None, :].astype(np.float32) * (0.75 + 0.25 * n[:, 2:3])
+    has_spec = spec_s[li] > 0
+    spec = np.zeros((len(li), 3), np.float32)
+    for ldir, lcol, shadowed in world.dir_lights:
+        ldir, lcol = ldir.astype(np.float32), lcol.astype(np.float32)
+        c = np.clip(n @ ldir, 0, None)
+        if shadowed and world.shadow is not None:
+            c = c * _shadow_factor(world.shadow, p, n)
+        light = light + c[:, None] * lcol[None, :]
+        if has_spec.any():
+            sp = np.nonzero(has_spec)[0]
+            h = _normalize(ldir[None, :] - dh[sp])
+            e = np.clip((n[sp] * h).sum(1), 0, None) ** spec_e[li[sp]]
+            spec[sp] += (e * (c[sp] > 0) * np.minimum(c[sp] * 4, 1))[:, None] * lcol
+    for lpos, lcol, lr in world.point_lights:
+        lpos, lcol = lpos.astype(np.float32), lcol.astype(np.float32)
+        dv = lpos[None, :] - p
+        dist2 = (dv * dv).sum(1)
+        c = np.clip((n * dv).sum(1), 0, None) / np.sqrt(dist2) / (1 + dist2 / (lr * lr))
+        light = light + c[:, None] * lcol[None, :]
+    out = alb_all
+    out[li] = alb_all[li] * light + spec_s[li, None] * spec
+    out[~hit] = 0
+    res, a = [], 0
+    for (b, _, _, _), n in zip(parts, sizes):
+        res.append(out[a:a + n].reshape(b.H, b.W, 3))
+        a += n
+    return res
 
 
-def _render(world: _World, K, T, width, height):
-    rays = _PerspectiveRays(K, T, width, height)
-    z, ids, aux = _cast(rays, world.prims)
-    rad = _shade(rays, world, z, ids, aux)
-    z = np.where(np.isfinite(z), z, 0.0)
-    return rad, z
+class _ViewCast:
+    """One view's rays and ray-cast buffers (one ray through each pixel centre)."""
+
+    def __init__(self, world: _World, K, T, width, height):
+        self.K, self.T, self.width, self.height = K, T, width, height
+        self.rays = _PerspectiveRays(K, T, width, height)
+        self.zbuf, self.ids, self.aux = _cast(self.rays, world.prims)
+        self.depth = np.where(np.isfinite(self.zbuf), self.zbuf, 0.0)
+        sky_ids = [k for k, p in enumerate(world.prims) if p.kind == "sky"]
+        self.sky = np.isin(self.ids, sky_ids) if sky_ids else np.zeros(self.ids.shape, bool)
+
+
+
+def _radiance(world: _World, casts: list, supersample: int = 1) -> list:
+    """Linear radiance [H, W, 3] of each _ViewCast; supersample > 1 averages ss x ss rays per
+    pixel (sub-pixel rays cast anew, shaded one view at a time to bound memory)."""
+    if supersample <= 1:
+        return _shade(world, [(c.rays, c.zbuf, c.ids, c.aux) for c in casts])
+    ss = int(supersample)
+    out = []
+    for c in casts:
+        Kss = np.diag([ss, ss, 1.0]) @ c.K  # exact under the pixel-centre convention
+        sub = _ViewCast(world, Kss, c.T, c.width * ss, c.height * ss)
+        rad = _shade(world, [(sub.rays, sub.zbuf, sub.ids, sub.aux)])[0]
+        out.append(rad.reshape(c.height, ss, c.width, ss, 3).mean((1, 3)))
+    return out
+
+
+def _render(world: _World, K, T, width, height, supersample: int = 1):
+    """(linear radiance [H, W, 3], depth [H, W] (0 = nothing hit), sky mask [H, W])."""
+    vc = _ViewCast(world, K, T, width, height)
+    return _radiance(world, [vc], supersample)[0], vc.depth, vc.sky
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1343,6 +1455,12 @@ def _make_object(rng, kind, center, size, mat, upright=False, ground_z=None):
     raise ValueError(kind)
 
 
+def _make_object_named(rng, kind, *args, **kwargs):
+    p = _make_object(rng, kind, *args, **kwargs)
+    p.kind = kind if kind not in ("box", "sphere") else p.kind
+    return p
+
+
 _OBJ_KINDS = ("box", "sphere", "cylinder", "torus", "rect", "disc", "slab", "rod", "fence",
               "heightfield", "mesh")
 _OBJ_PROBS = np.array([0.17, 0.14, 0.11, 0.06, 0.1, 0.04, 0.06, 0.14, 0.05, 0.05, 0.08])
@@ -1410,8 +1528,8 @@ def _overlap(depth_ref, K_ref, T_ref, depth_src, K_src, T_src, stride=2, tol=0.0
     if not good.any():
         return 0.0
     pix = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5, np.ones(xs.size)], 0)
-    pc = (np.linalg.inv(K_ref) @ pix) * z
-    T = T_src @ np.linalg.inv(T_ref)
+    pc = (_inv_K(K_ref) @ pix) * z
+    T = T_src @ _inv_T(T_ref)
     q = T[:3, :3] @ pc + T[:3, 3:4]
     zs = q[2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -1452,7 +1570,7 @@ def _photometric(rng, rad: np.ndarray, gain: float, *, noise=True, blur=True, jp
         r2 = ((xx + 0.5 - W / 2) ** 2 + (yy + 0.5 - H / 2) ** 2) / (0.25 * (W * W + H * H))
         img = img * (1 - rng.uniform(0.1, 0.4) * r2)[..., None].astype(np.float32)
     if blur and rng.random() < 0.5:
-        sig = rng.uniform(0.3, 1.2) * max(W, H) / 640 * 1.5
+        sig = rng.uniform(0.3, 1.0) * float(np.clip(max(W, H) / 480, 0.5, 2.0))
         if rng.random() < 0.2:                                       # motion blur
             L = max(2, int(round(sig * 3)))
             k = np.zeros((L, L), np.float32)
@@ -1483,11 +1601,12 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
                baseline_range: tuple = (0.02, 0.6), min_overlap: float = 0.4,
                num_objects: Optional[tuple] = None, tex_size: Optional[int] = None,
                photometric: bool = True, shadows: Optional[bool] = None,
-               background: Optional[str] = None) -> SynthScene:
+               background: Optional[str] = None, supersample: int = 1) -> SynthScene:
     """Render one seeded multi-view scene. View 0 is the reference; views 1.. are its sources.
 
-    depth_range: the reference view's depths all lie in this interval (metres) after the random
-      log-uniform global scaling (when the scene's own depth ratio allows it).
+    depth_range: the reference view's depths (all but the sky dome's) lie in this interval
+      (metres) after the random log-uniform global scaling (when the scene's own depth ratio
+      allows it; otherwise the scale centres the ratio on the interval).
     focal_range: focal length of the reference as a multiple of the width (sources vary by ~12 %).
     baseline_range: source baselines as a share of the reference's distance to its look-at point
       (log-uniform; 0.02 ~ 1 degree of parallax, 0.6 ~ 34 degrees).
@@ -1498,6 +1617,9 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
     photometric: False gives noise-free, blur-free, JPEG-free images with equal exposure.
     shadows: force the key light's shadow map on or off (default: random, 70 % on).
     background: "room" or "outdoor" (default: random).
+    supersample: anti-aliasing of the images: ss x ss rays per pixel, averaged (the depth is
+      still the exact depth of the ray through the pixel centre). Costs ~ss^2 in shading; use
+      2 or 3 for showcase scenes, 1 (default) for bulk training data.
     """
     seed = int(seed)
     rng = np.random.default_rng([seed, 0])
@@ -1533,7 +1655,7 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
         ctr = np.array([rr * math.cos(ang), rr * math.sin(ang), rng.uniform(-0.9, 0.6)])
         size = _log_uniform(rng, 0.12, 0.6)
         upright = rng.random() < 0.5
-        prims.append(_make_object(rng, kind, ctr, size, mats(), upright=upright, ground_z=ground_z))
+        prims.append(_make_object_named(rng, kind, ctr, size, mats(), upright=upright, ground_z=ground_z))
     if rng.random() < 0.4:  # a big slanted plane behind or through the cluster
         back = target + _normalize(target - C0) * rng.uniform(0.5, 1.5)
         R = _frame_from_z(_normalize(C0 - back) + rng.normal(0, 0.4, 3), rng)
@@ -1546,7 +1668,7 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
         ctr = centers[ci] + (target - centers[ci]) * a + rng.normal(0, 0.25 * dist * (1 - a), 3)
         kind = rng.choice(["rod", "rod", "rod", "fence", "sphere", "box", "slab"])
         size = _log_uniform(rng, 0.06, 0.3) * (dist * (1 - a) / 1.5)
-        prims.append(_make_object(rng, str(kind), ctr, size, mats(), upright=rng.random() < 0.5))
+        prims.append(_make_object_named(rng, str(kind), ctr, size, mats(), upright=rng.random() < 0.5))
     margin = 0.08 * dist
     prims = [p for p in prims if all(p.distance_to(C) > margin for C in centers)]
 
@@ -1581,20 +1703,22 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
             c = np.array([rr * math.cos(ang), rr * math.sin(ang), ground_z + s[2]])
             prims.append(_Box(_rot_z(rng.uniform(0, 6.3)), s, c, mats(patch=(1.0, 8.0))))
         rs = rng.uniform(30, 200)
-        sky = mats(patch=(0.5, 3.0), kind="noise" if rng.random() < 0.7 else "photo", emissive=True)
+        # sky coordinates are (direction / (0.3 + |up|)) * radius: the texture spans the sky ~1-3x
+        sky = mats(patch=(1.0 * rs, 4.0 * rs), kind="sky" if rng.random() < 0.85 else "photo", emissive=True)
         prims.append(_Sphere(np.eye(3), np.full(3, rs), np.zeros(3), sky, inside=True))
     prims = [p for p in prims if p.background or all(p.distance_to(C) > margin for C in centers)]
 
     # ---- textures (colour-jittered), sky made bright and bluish
     textures = []
     for i, kind in enumerate(mats.kinds):
-        tex = _color_jitter(rng_tex, _make_texture(rng_tex, tex_size, kind))
+        tex = _make_texture(rng_tex, tex_size, kind)
+        if kind != "sky":
+            tex = _color_jitter(rng_tex, tex)
         textures.append(_mipmaps(tex))
     for p in prims:
         for m in p.materials:
             if m.emissive:
-                sky_col = np.array([0.55, 0.7, 1.0]) * rng.uniform(0.6, 1.4) if rng.random() < 0.7 else rng.uniform(0.4, 1.0, 3)
-                m.tint = (sky_col * rng.uniform(0.8, 1.6)).astype(np.float32)
+                m.tint = np.full(3, rng.uniform(0.7, 1.5), np.float32)
 
     # ---- lights
     def dir_from(el_deg, az):
@@ -1614,15 +1738,15 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
     world = _World(prims, textures, ambient, dir_lights, point_lights)
     use_shadows = (rng.random() < 0.7) if shadows is None else shadows
     if use_shadows:
-        world.shadow = _build_shadow_map(world, res=int(np.clip(max(width, height) * 1.5, 192, 768)))
+        world.shadow = _build_shadow_map(world, res=int(np.clip(max(width, height), 160, 640)))
 
     # ---- render; re-draw sources that do not overlap the reference enough
-    rads, depths = [], []
+    casts, depths, skies = [], [], []
     for k, (K, T) in enumerate(cams):
-        rad, z = _render(world, K, T, width, height)
+        vc = _ViewCast(world, K, T, width, height)
         if k > 0:
-            ov = _overlap(depths[0], cams[0][0], cams[0][1], z, K, T)
-            best = (ov, K, T, rad, z)
+            ov = _overlap(depths[0], cams[0][0], cams[0][1], vc.depth, K, T)
+            best = (ov, vc)
             shrink = 1.0
             tries = 0
             while best[0] < min_overlap and tries < 6:
@@ -1632,19 +1756,24 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
                 C2 = -T2[:3, :3].T @ T2[:3, 3]
                 if not _camera_clear(C2, prims, margin):
                     continue
-                rad2, z2 = _render(world, K2, T2, width, height)
-                ov2 = _overlap(depths[0], cams[0][0], cams[0][1], z2, K2, T2)
+                vc2 = _ViewCast(world, K2, T2, width, height)
+                ov2 = _overlap(depths[0], cams[0][0], cams[0][1], vc2.depth, K2, T2)
                 if ov2 > best[0]:
-                    best = (ov2, K2, T2, rad2, z2)
-            _, K, T, rad, z = best
-            cams[k] = (K, T)
-        rads.append(rad)
-        depths.append(z)
+                    best = (ov2, vc2)
+            vc = best[1]
+            cams[k] = (vc.K, vc.T)
+        casts.append(vc)
+        depths.append(vc.depth)
+        skies.append(vc.sky)
+    rads = _radiance(world, casts, supersample)
+    del casts
     overlap = np.array([1.0] + [_overlap(depths[0], cams[0][0], cams[0][1], depths[k], *cams[k])
                                 for k in range(1, num_views)])
 
-    # ---- global scale: reference depths inside depth_range
-    zr = depths[0][depths[0] > 0]
+    # ---- global scale: reference depths (but the sky's) inside depth_range
+    zr = depths[0][(depths[0] > 0) & ~skies[0]]
+    if zr.size == 0:
+        zr = depths[0][depths[0] > 0]
     dmin, dmax = float(zr.min()), float(zr.max())
     lo_s, hi_s = depth_range[0] / dmin, depth_range[1] / dmax
     scale = _log_uniform(rng, lo_s, hi_s) if lo_s < hi_s else math.sqrt(lo_s * hi_s)
@@ -1664,7 +1793,7 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
             img = np.clip(np.clip(rads[k] * gain, 0, 1) ** (1 / 2.2) * 255 + 0.5, 0, 255).astype(np.uint8)
         views.append(SynthView(name=f"view_{k:03d}.png", image=img,
                                depth=(depths[k] * scale).astype(np.float32), K=K.astype(np.float64),
-                               cam_from_world=T))
+                               cam_from_world=T, sky=skies[k]))
     info = {"background": bg, "rig": rig, "objects": [p.kind for p in prims],
             "textures": list(mats.kinds), "shadows": bool(world.shadow is not None),
             "split": "val" if is_validation_seed(seed) else "train"}
@@ -1700,7 +1829,8 @@ def sample_points3d(scene: SynthScene, num_points: int = 400, seed: int = 0, tol
 
     Returns (xyz [P, 3], rgb [P, 3] uint8, tracks: list of [(view index, u, v)]) where a view is in
     a point's track when the point projects inside it, in front, and agrees with that view's
-    depth (nearest pixel) within `tol` relative. Only points seen by >= 2 views are kept.
+    depth (nearest pixel) within `tol` relative. Only points seen by >= 2 views are kept; sky
+    pixels are not sampled.
     """
     rng = np.random.default_rng([scene.seed, 7, seed])
     V = scene.num_views
@@ -1711,11 +1841,14 @@ def sample_points3d(scene: SynthScene, num_points: int = 400, seed: int = 0, tol
         ys = rng.integers(0, H, per * 3)
         xs = rng.integers(0, W, per * 3)
         z = v.depth[ys, xs]
-        keep = np.nonzero(z > 0)[0][:per]
+        ok = z > 0
+        if v.sky is not None:  # structure from motion does not reconstruct the sky
+            ok &= ~v.sky[ys, xs]
+        keep = np.nonzero(ok)[0][:per]
         ys, xs, z = ys[keep], xs[keep], z[keep].astype(np.float64)
         pix = np.stack([xs + 0.5, ys + 0.5, np.ones(len(xs))], 0)
-        pc = (np.linalg.inv(v.K) @ pix) * z
-        Tinv = np.linalg.inv(v.cam_from_world)
+        pc = (_inv_K(v.K) @ pix) * z
+        Tinv = _inv_T(v.cam_from_world)
         pw = (Tinv[:3, :3] @ pc + Tinv[:3, 3:4]).T
         obs = [[] for _ in range(len(pw))]
         for wi, w in enumerate(scene.views):
@@ -1829,7 +1962,7 @@ def contact_sheet(scene: SynthScene) -> np.ndarray:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m training.synth",
                                  description="Write one synthetic multi-view scene as a COLMAP text model.")
-    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--out", help="output folder (required unless --bench)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--width", type=int, default=640)
@@ -1837,10 +1970,31 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--points", type=int, default=400, help="sparse points to write")
     ap.add_argument("--clean", action="store_true", help="no noise, blur, JPEG or exposure changes")
     ap.add_argument("--background", choices=["room", "outdoor"], default=None)
+    ap.add_argument("--supersample", type=int, default=None,
+                    help="anti-aliasing: rays per pixel per axis (default 2 when writing a scene, "
+                         "1 with --bench, as for bulk training data)")
     ap.add_argument("--preview", action="store_true", help="also write preview.png (views and depths)")
+    ap.add_argument("--bench", type=int, default=0, metavar="N",
+                    help="only time N scenes (seeds SEED..SEED+N-1) at the given size and print s/scene")
     args = ap.parse_args(argv)
+    if args.bench:
+        import time
+
+        make_scene(args.seed, 1, 32, 24)  # warm the photo cache
+        t0, c0 = time.perf_counter(), time.process_time()
+        for sc in iter_scenes(args.seed, args.bench, num_views=args.views, width=args.width,
+                              height=args.height, photometric=not args.clean,
+                              supersample=args.supersample or 1):
+            pass
+        wall = (time.perf_counter() - t0) / args.bench
+        cpu = (time.process_time() - c0) / args.bench
+        print(f"{args.bench} scenes of {args.views} views {args.width}x{args.height}: "
+              f"{wall:.3f} s/scene wall, {cpu:.3f} s/scene CPU")
+        return 0
+    if not args.out:
+        ap.error("--out is required")
     scene = make_scene(args.seed, args.views, args.width, args.height, photometric=not args.clean,
-                       background=args.background)
+                       background=args.background, supersample=args.supersample or 2)
     write_scene_colmap(scene, args.out, num_points=args.points)
     if args.preview:
         cv2.imwrite(os.path.join(args.out, "preview.png"), contact_sheet(scene)[..., ::-1])

@@ -40,7 +40,7 @@ LOG = os.path.join(HERE, "logs", "train.jsonl")
 GAMMA = 0.6  # px, C-Net ground truth
 
 # progressive levels: (first step of the stage, levels searched)
-STAGES = ((0, (2,)), (1500, (2, 1)), (3000, (2, 1, 0)))
+STAGES = ((0, (2,)), (500, (2, 1)), (1000, (2, 1, 0)))
 
 
 def stage_levels(step: int) -> tuple[int, ...]:
@@ -123,7 +123,7 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
     if train_er:
         l_er, acc = er_loss(res.records, lines, gt, vis, opts.k)
         loss = loss + l_er
-        out["er_loss"] = float(l_er)
+        out["er_loss"] = float(l_er.detach())
         out["acc"] = acc
     j = res.level
     L = lines[j]
@@ -181,6 +181,7 @@ def main(argv=None):
     ap.add_argument("--height", type=int, default=128)
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--pool", type=int, default=64)
+    ap.add_argument("--refresh-every", type=int, default=3, help="steps between two new scenes in the pool")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--fresh", action="store_true", help="start from random weights")
@@ -223,7 +224,8 @@ def main(argv=None):
                 opt_er.step()
             if train_c:
                 opt_c.step()
-        pool.refresh(1, rng)
+        if done % args.refresh_every == 0:
+            pool.refresh(1, rng)
         state["next_seed"] = pool.next_seed
         if train_er:
             state["step"] += 1

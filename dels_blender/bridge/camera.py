@@ -25,6 +25,8 @@ FLIP = np.diag([1.0, -1.0, -1.0, 1.0])   # Blender camera axes expressed in Open
 PROP_W, PROP_H = "dels_width", "dels_height"
 PROP_ASPX, PROP_ASPY = "dels_pixel_aspect_x", "dels_pixel_aspect_y"
 PROP_IMAGE = "dels_image_name"
+# the photo a camera was imported with, kept while a depth map is shown as its background
+PROP_PHOTO = "dels_photo"
 
 
 def world_from_blender_camera(cam_from_world: np.ndarray) -> np.ndarray:
@@ -172,6 +174,18 @@ def background_image(obj):
         if bg.source == "IMAGE" and bg.image is not None:
             return bg.image
     return None
+
+
+def photo_image(obj):
+    """The camera's photo: the one recorded before a depth preview replaced it, else its
+    background image."""
+    import bpy
+    name = obj.get(PROP_PHOTO) if obj is not None else None
+    if name:
+        img = bpy.data.images.get(name)
+        if img is not None:
+            return img
+    return background_image(obj)
 
 
 def set_background_image(obj, image, alpha: float = 1.0) -> None:

@@ -6,6 +6,9 @@ import bpy
 
 POINTS_GROUP = "DELS Mesh to Points"
 POINT_MATERIAL = "DELS Point Color"
+# the points' copy of `color` that the material reads (Cycles does not resolve an attribute
+# called "color" on point clouds, so the node group stores it under this name too)
+RENDER_COLOR = "dels_color"
 
 
 def srgb_to_linear(rgb_u8: np.ndarray) -> np.ndarray:
@@ -36,19 +39,26 @@ def _add_point_attributes(me, rgb, confidence):
 
 
 def point_material():
+    """Emission of the `color` attribute: renders the photo colours as they are, without lights
+    (the photos already carry the scene's lighting)."""
     mat = bpy.data.materials.get(POINT_MATERIAL)
     if mat is not None:
         return mat
     mat = bpy.data.materials.new(POINT_MATERIAL)
-    mat.use_nodes = True
+    if mat.node_tree is None:
+        mat.use_nodes = True
     nt = mat.node_tree
-    bsdf = next(n for n in nt.nodes if n.type == "BSDF_PRINCIPLED")
+    nt.nodes.clear()
     attr = nt.nodes.new("ShaderNodeAttribute")
     attr.attribute_type = "GEOMETRY"
-    attr.attribute_name = "color"
-    attr.location = (-300, 200)
-    nt.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
-    bsdf.inputs["Roughness"].default_value = 1.0
+    attr.attribute_name = RENDER_COLOR
+    emit = nt.nodes.new("ShaderNodeEmission")
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    attr.location, emit.location, out.location = (-400, 0), (-150, 0), (100, 0)
+    nt.links.new(attr.outputs["Color"], emit.inputs["Color"])
+    emit.inputs["Strength"].default_value = 1.0
+    nt.links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    mat.diffuse_color = (0.8, 0.8, 0.8, 1.0)
     return mat
 
 
@@ -67,11 +77,23 @@ def points_node_group():
     gin = ng.nodes.new("NodeGroupInput")
     gout = ng.nodes.new("NodeGroupOutput")
     m2p = ng.nodes.new("GeometryNodeMeshToPoints")
+    named = ng.nodes.new("GeometryNodeInputNamedAttribute")
+    named.data_type = "FLOAT_COLOR"
+    named.inputs["Name"].default_value = "color"
+    store = ng.nodes.new("GeometryNodeStoreNamedAttribute")
+    store.data_type = "FLOAT_COLOR"
+    store.domain = "POINT"
+    store.inputs["Name"].default_value = RENDER_COLOR
     setmat = ng.nodes.new("GeometryNodeSetMaterial")
-    gin.location, m2p.location, setmat.location, gout.location = (-400, 0), (-150, 0), (100, 0), (350, 0)
+    for node, x in ((gin, -600), (m2p, -350), (named, -350), (store, -100), (setmat, 150), (gout, 400)):
+        node.location = (x, -250 if node is named else 0)
+    value_in = next(i for i in store.inputs if i.name == "Value" and i.enabled)
+    value_out = next(o for o in named.outputs if o.name == "Attribute" and o.enabled)
     ng.links.new(gin.outputs[0], m2p.inputs["Mesh"])
     ng.links.new(gin.outputs[1], m2p.inputs["Radius"])
-    ng.links.new(m2p.outputs["Points"], setmat.inputs["Geometry"])
+    ng.links.new(m2p.outputs["Points"], store.inputs["Geometry"])
+    ng.links.new(value_out, value_in)
+    ng.links.new(store.outputs["Geometry"], setmat.inputs["Geometry"])
     ng.links.new(setmat.outputs["Geometry"], gout.inputs[0])
     setmat.inputs["Material"].default_value = point_material()
     return ng
@@ -121,7 +143,8 @@ def new_mesh_object(name: str, vertices, faces, uv=None, image=None, collection=
 
 def photo_material(image):
     mat = bpy.data.materials.new(f"DELS {image.name}")
-    mat.use_nodes = True
+    if mat.node_tree is None:
+        mat.use_nodes = True
     nt = mat.node_tree
     bsdf = next(n for n in nt.nodes if n.type == "BSDF_PRINCIPLED")
     tex = nt.nodes.new("ShaderNodeTexImage")

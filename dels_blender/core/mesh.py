@@ -68,3 +68,23 @@ def depth_to_mesh(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
     xyz = (x_cam - t) @ R                                               # R^T (x - t)
     uv = np.stack([u / W, 1.0 - v / H], 1)
     return xyz.astype(np.float32), faces, uv.astype(np.float32)
+
+
+def remap_uv(uv: np.ndarray, K: np.ndarray, size: tuple[int, int], K_photo: np.ndarray,
+             size_photo: tuple[int, int]) -> np.ndarray:
+    """Texture coordinates of a depth map of size (W, H) with intrinsics K, moved to another
+    image of the same camera, e.g. the full-size photo when the depth map was computed on a
+    resized and cropped copy (K_photo at size_photo). Same bottom-left origin as depth_to_mesh.
+
+    uv [V, 2] -> [V, 2] float32; exact for any scaling and crop (both are pinhole maps)."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    K = np.asarray(K, dtype=np.float64)
+    Kp = np.asarray(K_photo, dtype=np.float64)
+    W, H = size
+    Wp, Hp = size_photo
+    px = uv[:, 0] * W
+    py = (1.0 - uv[:, 1]) * H
+    xn = (px - K[0, 2]) / K[0, 0]
+    yn = (py - K[1, 2]) / K[1, 1]
+    return np.stack([(xn * Kp[0, 0] + Kp[0, 2]) / Wp,
+                     1.0 - (yn * Kp[1, 1] + Kp[1, 2]) / Hp], 1).astype(np.float32)

@@ -46,7 +46,7 @@ def _image_tensor(view: View, device) -> torch.Tensor:
 def reconstruct(scene: Scene, config: DelsConfig,
                 progress: Optional[Callable[[float, str], None]] = None,
                 cancel: Optional[Callable[[], bool]] = None,
-                model: Optional[DelsNet] = None) -> ReconstructionResult:
+                model: Optional[DelsNet] = None, keep_candidates: bool = False) -> ReconstructionResult:
     """Depth and confidence per reference view, fused per view and into one cloud.
 
     Raises DelsError on bad input and errors.Cancelled when cancel() turns True (checked every
@@ -132,8 +132,13 @@ def reconstruct(scene: Scene, config: DelsConfig,
             depth = fd.float().cpu().numpy()
             confm = fc.float().cpu().numpy()
             pts = view_points(depth, confm, ref.image, ref.K, ref.cam_from_world)
-            results.append(ViewResult(r, depth, confm, ref.K.copy(), ref.cam_from_world.copy(), ref.image,
-                                      list(srcs), time.time() - t0, pts))
+            vr = ViewResult(r, depth, confm, ref.K.copy(), ref.cam_from_world.copy(), ref.image,
+                            list(srcs), time.time() - t0, pts)
+            if keep_candidates:
+                vr.candidates = [dict(source=s, depth=d.float().cpu().numpy(), confidence=c.float().cpu().numpy(),
+                                      delta_depth=dd.float().cpu().numpy())
+                                 for s, d, c, dd in zip(srcs, cand_d, cand_c, cand_dd)]
+            results.append(vr)
             log.info("%s: %.1f s, %d points", r, time.time() - t0, len(pts))
     feats.clear()
     fused = None

@@ -43,6 +43,9 @@ class ViewResult:
     sources: list[str]
     seconds: float
     points: PointCloud = field(default_factory=PointCloud.empty)
+    # per-source estimates before fusion, kept only on request (evaluation): dicts with
+    # source, depth [H, W], confidence [H, W], delta_depth [H, W]
+    candidates: list = field(default_factory=list)
 
     @property
     def stem(self) -> str:

@@ -55,10 +55,14 @@ def load_weights(path: Optional[str] = None, device: str | torch.device = "cpu")
         state = load_file(path, device="cpu")
     except Exception as e:
         raise DelsError(f"weights file {path} is damaged ({type(e).__name__})")
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    wrong = [k for k in own if k in state and state[k].shape != own[k].shape]
+    if missing or unexpected or wrong:
         raise DelsError(f"weights file {path} does not match the architecture "
-                        f"({len(missing)} missing, {len(unexpected)} unexpected tensors)")
+                        f"({len(missing)} missing, {len(unexpected)} unexpected, {len(wrong)} mis-shaped tensors)")
+    model.load_state_dict(state)
     return model.to(device).eval()
 
 

@@ -1,7 +1,7 @@
 """bpy operators: import cameras, solve from photos, reconstruct, depth previews."""
 import bpy
 
-from . import cameras, preview, reconstruct
+from . import _job, cameras, preview, reconstruct
 
 classes = (*cameras.classes, reconstruct.DELS_OT_reconstruct, *preview.classes)
 
@@ -9,8 +9,10 @@ classes = (*cameras.classes, reconstruct.DELS_OT_reconstruct, *preview.classes)
 def register():
     for c in classes:
         bpy.utils.register_class(c)
+    _job.register()
 
 
 def unregister():
+    _job.unregister()
     for c in reversed(classes):
         bpy.utils.unregister_class(c)

@@ -15,7 +15,28 @@ import bpy
 from ..core.errors import Cancelled, DelsError
 
 # what the panel shows; module state (not scene data) so a running job never dirties the scene
-STATE = {"running": False, "label": "", "fraction": 0.0, "message": "", "cancelling": False}
+STATE = {"running": False, "label": "", "fraction": 0.0, "message": "", "cancelling": False,
+         "job": None}
+
+
+@bpy.app.handlers.persistent
+def _on_load_pre(*_args):
+    """Opening another file drops modal handlers: cancel the worker and free the UI."""
+    job = STATE.get("job")
+    if job is not None:
+        job.cancel()
+    STATE.update(running=False, cancelling=False, message="", job=None)
+
+
+def register():
+    if _on_load_pre not in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.append(_on_load_pre)
+
+
+def unregister():
+    _on_load_pre()
+    while _on_load_pre in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(_on_load_pre)
 
 
 class Job:
@@ -149,7 +170,7 @@ class JobOperator:
             return {"CANCELLED"}
         self._job = Job(work).start()
         STATE.update(running=True, label=self.job_label, fraction=0.0, message="Starting...",
-                     cancelling=False)
+                     cancelling=False, job=self._job)
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.progress_begin(0, 1000)
@@ -179,7 +200,7 @@ class JobOperator:
             context.workspace.status_text_set(None)
         except Exception:
             pass
-        STATE.update(running=False, cancelling=False, message="")
+        STATE.update(running=False, cancelling=False, message="", job=None)
         for window in wm.windows:
             for area in window.screen.areas:
                 area.tag_redraw()

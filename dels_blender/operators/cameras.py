@@ -1,5 +1,4 @@
 """Cameras in: COLMAP import and solving cameras from photos (both end in `build_cameras`)."""
-from __future__ import annotations
 
 import os
 
@@ -10,7 +9,7 @@ from bpy.props import StringProperty
 from ..core.errors import DelsError
 from ..bridge import camera as bcam
 from ..bridge import objects as bobj
-from ..bridge.views import SPARSE_PROP
+from ..bridge.views import POINT_ID, POINT_IDS, SPARSE_PROP
 from . import _sfm
 from ._job import JobOperator, one_line
 
@@ -46,14 +45,25 @@ def build_cameras(context, scene) -> bpy.types.Collection:
     coll = bpy.data.collections.new(CAMERAS_COLLECTION)
     bl_scene.collection.children.link(coll)
     first = None
+    centres = np.stack([v.projection_center() for v in scene.views])
+    if len(centres) > 1:
+        dist = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+        np.fill_diagonal(dist, np.inf)
+        spacing = float(np.median(dist.min(1)))
+    else:
+        spacing = 1.0
+    spacing = spacing if np.isfinite(spacing) and spacing > 0 else 1.0
+    made = {}
     for v in scene.views:
         cam = bpy.data.cameras.new(v.stem)
         obj = bpy.data.objects.new(v.stem, cam)
         coll.objects.link(obj)
         bcam.apply_to_camera(obj, v.K, v.cam_from_world, v.width, v.height)
         obj[bcam.PROP_IMAGE] = v.name
-        cam.display_size = 0.2
-        cam.clip_start = 0.01
+        made[v.name] = obj
+        cam.display_size = 0.3 * spacing       # cameras drawn at the scale of the rig
+        cam.clip_start = 0.01 * spacing
+        cam.clip_end = max(cam.clip_end, 1000.0 * spacing)
         if v.image_path and os.path.isfile(v.image_path):
             img = bpy.data.images.load(v.image_path, check_existing=True)
         elif v.image is not None:
@@ -62,26 +72,26 @@ def build_cameras(context, scene) -> bpy.types.Collection:
             raise DelsError(f"Photo not found: {v.image_path or v.name}")
         bcam.set_background_image(obj, img)
         first = first or obj
-    # sparse points (union over views by point id)
+    # sparse points (union over views by point id); each camera keeps the ids it sees so that
+    # scene cameras give the core the same co-visibility as the COLMAP model
     ids, pts = [], []
     for v in scene.views:
-        if len(v.points3D):
+        if len(v.points3D) and len(v.point_ids) == len(v.points3D):
             pts.append(np.asarray(v.points3D, np.float64).reshape(-1, 3))
-            ids.append(np.asarray(v.point_ids, np.int64).reshape(-1) if len(v.point_ids) == len(v.points3D)
-                       else np.full(len(v.points3D), -1, np.int64))
+            ids.append(np.asarray(v.point_ids, np.int64).reshape(-1))
     if pts:
         P, I = np.concatenate(pts), np.concatenate(ids)
-        keep = np.ones(len(P), bool)
-        known = I >= 0
-        _, first_idx = np.unique(I[known], return_index=True)
-        keep[known] = False
-        keep[np.nonzero(known)[0][first_idx]] = True
-        P = P[keep]
-        centres = np.stack([v.projection_center() for v in scene.views])
-        dist = np.median(np.linalg.norm(P[:, None, :] - centres[None, :1, :], axis=2)) if len(P) else 1.0
+        I, first_idx = np.unique(I, return_index=True)
+        P = P[first_idx]
+        dist = np.median(np.linalg.norm(P - centres[0], axis=1)) if len(P) else 1.0
         obj = bobj.new_points_object("DELS sparse points", P, np.full((len(P), 3), 200, np.uint8),
                                      None, coll, radius=float(dist) * 0.002)
+        attr = obj.data.attributes.new(POINT_ID, "INT", "POINT")
+        attr.data.foreach_set("value", I.astype(np.int32))
         obj[SPARSE_PROP] = True
+        for v in scene.views:
+            if len(v.point_ids):
+                made[v.name][POINT_IDS] = np.asarray(v.point_ids, np.int32).tolist()
     if first is not None:
         bl_scene.camera = first
         bcam.use_camera_resolution(bl_scene, first)
@@ -126,7 +136,7 @@ class DELS_OT_solve_photos(JobOperator, bpy.types.Operator):
     """Solve cameras from a folder of photos with pycolmap (features, matching, mapping, undistortion) and import them"""
     bl_idname = "dels.solve_photos"
     bl_label = "Solve Cameras from Photos"
-    bl_options = {"REGISTER", "UNDO"}
+    bl_options = {"UNDO"}      # no redo panel: re-running a long job synchronously would block
     job_label = "Solving cameras"
 
     directory: StringProperty(name="Photo Folder", subtype="DIR_PATH",

@@ -1,5 +1,4 @@
 """Depth previews: a camera's depth/confidence as its background; open images in the Image Editor."""
-from __future__ import annotations
 
 import bpy
 from bpy.props import EnumProperty, StringProperty
@@ -84,7 +83,7 @@ class DELS_OT_open_image(bpy.types.Operator):
 
 
 class DELS_OT_use_camera(bpy.types.Operator):
-    """Make this camera the scene camera with its photo's resolution"""
+    """Make this camera the scene camera, with its photo's resolution and pixel aspect as the render size"""
     bl_idname = "dels.use_camera"
     bl_label = "Use Camera"
     bl_options = {"REGISTER", "UNDO"}
@@ -98,6 +97,9 @@ class DELS_OT_use_camera(bpy.types.Operator):
             return {"CANCELLED"}
         context.scene.camera = obj
         bcam.use_camera_resolution(context.scene, obj)
+        space = getattr(context, "space_data", None)
+        if space is not None and space.type == "VIEW_3D":
+            space.region_3d.view_perspective = "CAMERA"
         return {"FINISHED"}
 
 

@@ -1,8 +1,6 @@
 """dels.reconstruct: selected (or all) cameras -> core pipeline -> points / meshes / depth images."""
-from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import bpy
@@ -17,7 +15,8 @@ from ._job import JobOperator
 
 RESULT_COLLECTION = "DELS Reconstruction"
 # custom properties on camera objects naming their latest depth images
-PROP_DEPTH, PROP_CONF, PROP_DATA, PROP_PHOTO = "dels_depth", "dels_confidence", "dels_depth_data", "dels_photo"
+PROP_DEPTH, PROP_CONF, PROP_DATA = "dels_depth", "dels_confidence", "dels_depth_data"
+PROP_PHOTO = bcam.PROP_PHOTO
 
 
 def _pipeline():
@@ -42,7 +41,7 @@ def _unique_name(base: str, existing) -> str:
 def build_outputs(context, result, options: dict) -> bpy.types.Collection:
     """Blender data for a ReconstructionResult in a new, uniquely named collection."""
     from ..core.depth_colors import colorize_confidence, colorize_depth
-    from ..core.mesh import depth_to_mesh
+    from ..core.mesh import depth_to_mesh, remap_uv
 
     scene = context.scene
     coll = bpy.data.collections.new(_unique_name(RESULT_COLLECTION, bpy.data.collections))
@@ -63,11 +62,13 @@ def build_outputs(context, result, options: dict) -> bpy.types.Collection:
         if output in {"MESH", "BOTH"}:
             V, F, UV = depth_to_mesh(depth, vr.K, vr.cam_from_world, options["max_rel_jump"])
             if len(F):
-                photo = None
-                if cam is not None:
-                    name = cam.get(PROP_PHOTO)
-                    photo = bpy.data.images.get(name) if name else bcam.background_image(cam)
-                if photo is None:
+                photo = bcam.photo_image(cam) if cam is not None else None
+                original = options.get("originals", {}).get(vr.name)
+                if photo is not None and original is not None:
+                    # map the full photo, not the resized/cropped copy the depth was made on
+                    K_o, w_o, h_o = original
+                    UV = remap_uv(UV, vr.K, (depth.shape[1], depth.shape[0]), K_o, (w_o, h_o))
+                else:
                     photo = bobj.image_from_rgb(f"DELS photo {label}", vr.image)
                 o = bobj.new_mesh_object(f"DELS mesh {label}", V, F, UV, photo, coll)
                 o["dels_camera"] = label
@@ -95,7 +96,7 @@ class DELS_OT_reconstruct(JobOperator, bpy.types.Operator):
     """Reconstruct depth, points and meshes for the selected cameras with DELS-MVS (Esc cancels)"""
     bl_idname = "dels.reconstruct"
     bl_label = "Reconstruct"
-    bl_options = {"REGISTER", "UNDO"}
+    bl_options = {"UNDO"}      # no redo panel: re-running a long job synchronously would block
     job_label = "DELS Reconstruct"
 
     use_all_cameras: BoolProperty(
@@ -125,7 +126,8 @@ class DELS_OT_reconstruct(JobOperator, bpy.types.Operator):
         scene, refs = bviews.gather(context, self.use_all_cameras or settings.use_all_cameras)
         config = settings.to_config(get_prefs(context), refs)
         options = dict(output=settings.output, fuse_all=settings.fuse_all,
-                       max_rel_jump=settings.max_rel_jump, point_size=settings.point_size)
+                       max_rel_jump=settings.max_rel_jump, point_size=settings.point_size,
+                       originals={v.name: (v.K.copy(), v.width, v.height) for v in scene.views})
         self._options = options
 
         def work(progress, cancel):

@@ -2,7 +2,6 @@
 import bpy
 
 from .. import deps
-from ..bridge import camera as bcam
 from ..bridge import views as bviews
 from ..operators._job import STATE
 from ..operators.preview import active_camera
@@ -29,6 +28,10 @@ class VIEW3D_PT_dels_cameras(_DelsPanel, bpy.types.Panel):
         sel = [o for o in context.selected_objects if o.type == "CAMERA"]
         layout.label(text=f"{len(with_photo)} of {len(cams)} cameras have a photo, {len(sel)} selected",
                      icon="CAMERA_DATA")
+        cam = active_camera(context)
+        if cam is not None:
+            layout.operator("dels.use_camera", text=f"Look Through {cam.name}",
+                            icon="VIEW_CAMERA").camera = cam.name
 
 
 class VIEW3D_PT_dels_reconstruct(_DelsPanel, bpy.types.Panel):

@@ -22,8 +22,7 @@ def skip(reason: str):
 
 def in_real_blender() -> bool:
     """True inside a Blender binary, False under the PyPI bpy module."""
-    return not getattr(bpy.app, "module", False) if hasattr(bpy.app, "module") else \
-        os.path.basename(sys.executable).lower().startswith("python") is False
+    return bool(bpy.app.binary_path)
 
 
 def enable():
@@ -96,7 +95,7 @@ def select_only(names):
 
 
 def import_synth(tmp_path, **kw):
-    from . import synth
+    from dels_blender.samples import synthetic as synth
     d = synth.make_scene(str(tmp_path / "synth"), **kw)
     bpy.ops.dels.import_colmap(directory=d["sparse"], image_directory=d["images"])
     return d

@@ -1,7 +1,7 @@
 """Tests of the core helpers the Blender side uses: depth_to_mesh and the depth colour maps."""
 import numpy as np
 
-from dels_blender.core.mesh import depth_to_mesh
+from dels_blender.core.mesh import depth_to_mesh, remap_uv
 from dels_blender.core.depth_colors import colorize_depth, colorize_confidence
 
 
@@ -73,3 +73,15 @@ def test_colormaps():
     assert colorize_depth(np.zeros((3, 3))).max() == 0
     k = colorize_confidence(np.array([[0.0, 1.0]]))
     assert k.shape == (1, 2, 3) and k[0, 1, 0] > k[0, 0, 0]
+
+
+def test_remap_uv_to_the_full_photo():
+    K, T = _rig(W=80, H=60)
+    Ks = np.diag([0.5, 0.5, 1.0]) @ K          # half size 40 x 30, cropped to 40 x 24
+    depth = np.full((24, 40), 2.0)
+    V, F, UV = depth_to_mesh(depth, Ks, T)
+    uv = remap_uv(UV, Ks, (40, 24), K, (80, 60))
+    x = V.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    p = x[:, :2] / x[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    assert np.allclose(uv[:, 0] * 80, p[:, 0], atol=1e-3)
+    assert np.allclose((1 - uv[:, 1]) * 60, p[:, 1], atol=1e-3)

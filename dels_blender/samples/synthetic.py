@@ -1,5 +1,8 @@
-"""A small synthetic photogrammetry scene made here (no downloads): a textured ground plane with
-a box and a sphere, seen by cameras on a circle. Exact depth, photos, and a COLMAP text model.
+"""The project's own sample scene (no downloads): a textured ground plane with a box and a
+sphere, seen by cameras on an arc. Exact depth, photos and a COLMAP text model, pure numpy
+(a ray caster), used by the tests and for the shipped sample:
+
+    python -m dels_blender.samples.synthetic OUT_DIR [--views 8] [--width 480] [--height 360]
 
 World axes: z up. Cameras: OpenCV axes (x right, y down, z forward), COLMAP pixel centres.
 """
@@ -141,15 +144,35 @@ def make_scene(root: str, n_views=4, W=96, H=72, n_points=300, distorted=False, 
              for n, (K, T), s in zip(names, cams, seen)]
     write_colmap_text(Scene(views), sparse)
     if distorted:
-        # the same cameras as OPENCV with zero distortion: not pinhole, so it goes through
-        # pycolmap's undistortion, which must give the same pinhole cameras back
+        # the same cameras as OPENCV with a tiny distortion: not pinhole, so it goes through
+        # pycolmap's undistortion, which must give (nearly) the same pinhole cameras back
         path = os.path.join(sparse, "cameras.txt")
         lines = []
         for line in open(path):
             tok = line.split()
             if tok and not line.startswith("#") and tok[1] == "PINHOLE":
-                line = " ".join([tok[0], "OPENCV", *tok[2:], "0", "0", "0", "0"]) + "\n"
+                line = " ".join([tok[0], "OPENCV", *tok[2:], "0.0005", "0", "0", "0"]) + "\n"
             lines.append(line)
         open(path, "w").writelines(lines)
     return dict(root=root, images=img_dir, sparse=sparse, names=names, cams=cams,
                 renders=renders, points=X[keep], W=W, H=H)
+
+
+def main(argv=None):
+    import argparse
+    p = argparse.ArgumentParser(description="write the synthetic sample scene")
+    p.add_argument("out")
+    p.add_argument("--views", type=int, default=8)
+    p.add_argument("--width", type=int, default=480)
+    p.add_argument("--height", type=int, default=360)
+    p.add_argument("--spread", type=float, default=1.4, help="arc of the cameras in radians")
+    a = p.parse_args(argv)
+    d = make_scene(a.out, n_views=a.views, W=a.width, H=a.height, n_points=2000, spread=a.spread)
+    np.savez_compressed(os.path.join(a.out, "depth_gt.npz"),
+                        depth=np.stack([r[1] for r in d["renders"]]), names=np.array(d["names"]))
+    print(f"wrote {len(d['names'])} photos and a COLMAP model with {len(d['points'])} points "
+          f"to {a.out}")
+
+
+if __name__ == "__main__":
+    main()

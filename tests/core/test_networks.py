@@ -1,0 +1,103 @@
+"""Networks: shapes, gradients, CPU/CUDA parity, weights I/O."""
+import os
+
+import pytest
+import torch
+
+from dels_blender.core.config import SearchOptions
+from dels_blender.core.errors import DelsError
+from dels_blender.core.estimate import ViewFeatures, estimate_depth, level_lines
+from dels_blender.core.models import DelsNet, ModelConfig
+from dels_blender.core.models.ernet import sample_along_line
+from dels_blender.core.weights_io import load_weights, save_weights
+from .analytic import intrinsics, look_at
+
+
+def _pair(W=64, H=48):
+    K = torch.tensor(intrinsics(W, H))[None]
+    Tr = torch.tensor(look_at([0, 0, 0], [0, 0, 4]))[None]
+    Ts = torch.tensor(look_at([0.4, 0, 0], [0, 0, 4]))[None]
+    return K, Tr, Ts
+
+
+def _run(net, device="cpu", W=64, H=48, record=False):
+    torch.manual_seed(1)
+    img = torch.rand(2, 3, H, W, device=device)
+    K, Tr, Ts = (x.to(device) for x in _pair(W, H))
+    f = ViewFeatures.compute(net, img)
+    ref = ViewFeatures([[x[:1] for x in p] for p in f.pyr])
+    src = ViewFeatures([[x[1:] for x in p] for p in f.pyr])
+    lines = level_lines(K, K, Tr, Ts, (H, W), torch.tensor([4.0], dtype=torch.float64, device=device))
+    return estimate_depth(net, ref, src, lines, SearchOptions(), record=record)
+
+
+def test_shapes():
+    net = DelsNet().eval()
+    with torch.no_grad():
+        f = net.fpn(torch.rand(1, 3, 48, 64))
+    assert [tuple(x.shape) for x in f] == [(1, 8, 48, 64), (1, 16, 24, 32), (1, 32, 12, 16)]
+    with torch.no_grad():
+        res, conf = _run(net)
+    assert res.depth.shape == (1, 48, 64) and conf.shape == (1, 48, 64)
+    assert ((conf >= 0) & (conf <= 1)).all()
+    assert res.entropy.shape == (1, 48, 64)
+
+
+def test_sampling_along_line_hits_the_right_pixels():
+    feat = torch.arange(16 * 16, dtype=torch.float32).view(1, 1, 16, 16)
+    center = torch.tensor([[[[8.5]], [[4.5]]]])  # pixel (8, 4) centre
+    direction = torch.tensor([[[[1.0]], [[0.0]]]])
+    s, inb = sample_along_line(feat, center, direction, torch.tensor([[[2.0]]]))
+    # δ = 2: samples one pixel apart, sample 12 at the centre
+    vals = s[0, 0, :, 0, 0]
+    assert vals[12] == 4 * 16 + 8 and vals[13] == 4 * 16 + 9 and vals[11] == 4 * 16 + 7
+    assert inb[0, :, 0, 0].sum() < 25  # the outer samples leave the 16-px image
+
+
+def test_gradients_reach_every_trained_part():
+    net = DelsNet().train()
+    res, conf = _run(net, record=True)
+    loss = sum(r.logits.logsumexp(1).mean() for r in res.records) + conf.mean()
+    loss.backward()
+    for name in ("fpn", "ernets.0", "ernets.1", "ernets.2", "cnet"):
+        grads = [p.grad for n, p in net.named_parameters() if n.startswith(name)]
+        assert any(g is not None and g.abs().sum() > 0 for g in grads), name
+    # no gradient through the previous iteration's state
+    assert all(not r.E_prev.requires_grad for r in res.records)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cpu_cuda_parity():
+    torch.manual_seed(0)
+    net = DelsNet().eval()
+    with torch.no_grad():
+        a, ca = _run(net)
+        b, cb = _run(net.cuda(), "cuda")
+    agree = (a.depth - b.depth.cpu()).abs() <= 1e-3 * a.depth.abs().clamp_min(1e-6)
+    assert agree.float().mean() > 0.99
+    assert (ca - cb.cpu()).abs().max() < 1e-3
+
+
+def test_weights_round_trip_and_bad_files(tmp_path):
+    torch.manual_seed(0)
+    net = DelsNet()
+    p = str(tmp_path / "w.safetensors")
+    save_weights(net, p, {"note": "test"})
+    back = load_weights(p)
+    for (k, a), (_, b) in zip(net.state_dict().items(), back.state_dict().items()):
+        assert torch.equal(a, b), k
+    with pytest.raises(DelsError, match="not found"):
+        load_weights(str(tmp_path / "missing.safetensors"))
+    bad = tmp_path / "corrupt.safetensors"
+    bad.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(DelsError, match="not a valid"):
+        load_weights(str(bad))
+    other = DelsNet(ModelConfig(feature_widths=(8, 16, 24)))
+    q = str(tmp_path / "other.safetensors")
+    save_weights(other, q)
+    import json
+    from safetensors.torch import load_file, save_file
+    tensors = load_file(q)
+    save_file(tensors, q, metadata={"format": "dels-mvs-weights", "config": json.dumps(ModelConfig().to_dict())})
+    with pytest.raises(DelsError, match="does not match"):
+        load_weights(q)

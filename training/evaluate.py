@@ -1,0 +1,237 @@
+"""Evaluate weights on the synthetic validation split and on scene folders with ground truth.
+
+    python -m training.evaluate --val 10                       # synthetic validation scenes
+    python -m training.evaluate --scene ../shared/data/sun3d_room   # PEERS.md protocol
+    python -m training.evaluate --scene DIR --previews OUT_DIR     # also save depth previews
+
+Metrics (PEERS.md's definitions, per reference view, averaged with equal weight):
+  AbsRel over kept pixels K = V ∩ {estimate > 0}; ca<t = |{K: rel < t}| / |V| (missing counts as
+  failure); compl = |K| / |V|; F@τ on back-projected points of all references (τ = 1 % and 2 % of
+  the median ground-truth depth, point sets above 300,000 subsampled with a fixed seed).
+Per source, before fusion: share of pixels with epipolar error < 1 px and < 3 px (distance in the
+source image between the projections of the estimated and the true depth), and the C-Net's AUC
+for ranking pixels by the γ = 0.6 px criterion.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+GAMMA = 0.6
+
+
+def depth_metrics(est: np.ndarray, gt: np.ndarray) -> dict:
+    if est.shape != gt.shape:
+        import cv2
+        est = cv2.resize(est, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
+    V = gt > 0
+    Kp = V & (est > 0)
+    nV = max(int(V.sum()), 1)
+    rel = np.abs(est - gt) / np.where(gt > 0, gt, 1)
+    out = {"AbsRel": float(rel[Kp].mean()) if Kp.any() else float("nan"), "compl": Kp.sum() / nV}
+    for t in (0.01, 0.02, 0.05, 0.10):
+        out[f"ca<{int(t * 100)}%"] = float((Kp & (rel < t)).sum() / nV)
+    return out
+
+
+def epipolar_error(depth_est, depth_gt, K_ref, T_ref, K_src, T_src) -> np.ndarray:
+    """|p(d_est) - p(d_gt)| in source pixels, inf where either is missing or behind the source."""
+    H, W = depth_gt.shape
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    rays = np.linalg.inv(K_ref) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    rel = T_src @ np.linalg.inv(T_ref)
+
+    def proj(d):
+        Q = rel[:3, :3] @ (rays * d.ravel()) + rel[:3, 3:]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (K_src @ Q)[:2] / Q[2], Q[2]
+    pe, ze = proj(depth_est)
+    pg, zg = proj(depth_gt)
+    err = np.linalg.norm(pe - pg, axis=0)
+    bad = (depth_est.ravel() <= 0) | (depth_gt.ravel() <= 0) | (ze <= 0) | (zg <= 0) | ~np.isfinite(err)
+    err[bad] = np.inf
+    return err.reshape(H, W)
+
+
+def auc(score: np.ndarray, label: np.ndarray) -> float:
+    """Area under the ROC curve (Mann-Whitney U with average ranks for ties)."""
+    from scipy.stats import rankdata
+    pos, neg = label.sum(), (~label).sum()
+    if pos == 0 or neg == 0:
+        return float("nan")
+    r = rankdata(score)
+    return float((r[label].sum() - pos * (pos + 1) / 2) / (pos * neg))
+
+
+def backproject_world(depth, K, T, mask):
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    pix = np.stack([u[mask], v[mask], np.ones(mask.sum())])
+    P = (np.linalg.inv(K) @ pix) * depth[mask]
+    return ((P - T[:3, 3:]).T @ T[:3, :3]).astype(np.float64)  # R^T (p - t)
+
+
+def fscore(est_pts, gt_pts, tau, seed=0, cap=300_000) -> tuple[float, float, float]:
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(seed)
+    if len(est_pts) > cap:
+        est_pts = est_pts[rng.choice(len(est_pts), cap, replace=False)]
+    if len(gt_pts) > cap:
+        gt_pts = gt_pts[rng.choice(len(gt_pts), cap, replace=False)]
+    if len(est_pts) == 0 or len(gt_pts) == 0:
+        return 0.0, 0.0, 0.0
+    P = float((cKDTree(gt_pts).query(est_pts, k=1)[0] < tau).mean())
+    R = float((cKDTree(est_pts).query(gt_pts, k=1)[0] < tau).mean())
+    return (2 * P * R / (P + R) if P + R > 0 else 0.0), P, R
+
+
+def per_source_metrics(vr, gt, scene_views) -> list[dict]:
+    """Epipolar error shares and AUC for each source estimate of one reference."""
+    out = []
+    for c in vr.candidates:
+        src = scene_views[c["source"]]
+        err = epipolar_error(c["depth"], gt, vr.K, vr.cam_from_world, src.K, src.cam_from_world)
+        V = gt > 0
+        lab = err[V] < GAMMA
+        out.append({"epi<1px": float((err[V] < 1).mean()), "epi<3px": float((err[V] < 3).mean()),
+                    "auc": auc(c["confidence"][V], lab), "gamma_share": float(lab.mean())})
+    return out
+
+
+def summarize(rows: list[dict]) -> dict:
+    keys = rows[0].keys() if rows else []
+    return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
+
+
+def evaluate_scene(scene, gts: dict, cfg, weights=None, previews=None, model=None) -> dict:
+    """Run the pipeline on the scene's references (cfg.refs) and score against gts {name: depth}."""
+    from dels_blender.core.pipeline import reconstruct
+    from dels_blender.core.io.images import prepare_view
+    t = time.time()
+    res = reconstruct(scene, cfg, keep_candidates=True, model=model)
+    secs = time.time() - t
+    prepared = {}
+    per_view, per_src = [], []
+    est_pts, gt_pts = [], []
+    for vr in res.views:
+        gt = gts[vr.name]
+        if gt.shape != vr.depth.shape:
+            import cv2
+            gt_r = cv2.resize(gt, (vr.depth.shape[1], vr.depth.shape[0]), interpolation=cv2.INTER_NEAREST)
+        else:
+            gt_r = gt
+        per_view.append(depth_metrics(vr.depth, gt_r))
+        for s in vr.sources:
+            if s not in prepared:
+                prepared[s] = prepare_view(scene.view(s), cfg.max_size)
+        per_src += per_source_metrics(vr, gt_r, prepared)
+        est_pts.append(backproject_world(vr.depth, vr.K, vr.cam_from_world, (vr.depth > 0) & (gt_r > 0)))
+        gt_pts.append(backproject_world(gt_r, vr.K, vr.cam_from_world, gt_r > 0))
+        if previews:
+            from dels_blender.core.depth_colors import colorize_confidence, colorize_depth
+            from dels_blender.core.outputs import write_png
+            near, far = np.percentile(gt_r[gt_r > 0], [2, 98]) if (gt_r > 0).any() else (None, None)
+            write_png(os.path.join(previews, f"{vr.stem}_depth.png"),
+                      np.concatenate([vr.image, colorize_depth(vr.depth, near, far), colorize_depth(gt_r, near, far),
+                                      colorize_confidence(vr.confidence)], 1))
+    out = summarize(per_view)
+    med = float(np.median(np.concatenate([g[g > 0] for g in gts.values()])))
+    E, G = np.concatenate(est_pts), np.concatenate(gt_pts)
+    for pct in (1, 2):
+        f, p, r = fscore(E, G, med * pct / 100)
+        out[f"F@{pct}%"], out[f"P@{pct}%"], out[f"R@{pct}%"] = f, p, r
+    out.update({f"src_{k}": v for k, v in summarize(per_src).items()})
+    out["s/map"] = secs / max(len(res.views), 1)
+    out["peak_rss_gb"] = res.summary["peak_rss_gb"]
+    out["views"] = len(res.views)
+    return out
+
+
+def load_folder(root: str, max_size: int):
+    """A scene folder: sparse/ + images/ + depth_gt/ (16-bit PNG in mm, or .npy in model units),
+    pairs.txt / pair.txt if present."""
+    import cv2
+    from dels_blender.core.io import read_colmap, read_pairs
+    scene = read_colmap(os.path.join(root, "sparse"), os.path.join(root, "images"))
+    for name in ("pairs.txt", "pair.txt"):
+        p = os.path.join(root, name)
+        if os.path.isfile(p):
+            scene.pairs = read_pairs(p, scene.names())
+            break
+    gts = {}
+    for v in scene.views:
+        stem = os.path.splitext(v.name)[0]
+        npy = os.path.join(root, "depth_gt", stem + ".npy")
+        png = os.path.join(root, "depth_gt", v.name)
+        if os.path.isfile(npy):
+            gts[v.name] = np.load(npy).astype(np.float32)
+        elif os.path.isfile(png):
+            gts[v.name] = cv2.imread(png, cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+    return scene, gts
+
+
+def validation_scenes(n: int, width: int, height: int, views: int = 5):
+    """The first n scenes of the fixed validation split, as (Scene, {name: depth})."""
+    from dels_blender.core.scene import Scene, View
+    from training.synth import VALIDATION_SEEDS, make_scene
+    for seed in list(VALIDATION_SEEDS)[:n]:
+        sc = make_scene(seed, num_views=views, width=width, height=height)
+        vs = [View(v.name, v.K, v.cam_from_world, width, height, image=v.image) for v in sc.views]
+        names = [v.name for v in vs]
+        yield Scene(vs, pairs={names[0]: names[1:]}), {names[0]: sc.views[0].depth}
+
+
+def main(argv=None):
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from dels_blender.core.config import DelsConfig, FusionOptions
+    from dels_blender.core.weights_io import load_weights
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--val", type=int, default=0, help="number of synthetic validation scenes")
+    ap.add_argument("--val-size", default="640x480")
+    ap.add_argument("--scene", help="folder with sparse/, images/, depth_gt/")
+    ap.add_argument("--refs", help="comma-separated references (default: those of pairs.txt, else all)")
+    ap.add_argument("--weights")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--num-sources", type=int, default=4)
+    ap.add_argument("--max-size", type=int, default=640)
+    ap.add_argument("--beta", type=float, default=FusionOptions.beta)
+    ap.add_argument("--depth-hint", type=float)
+    ap.add_argument("--previews", help="folder for image | depth | ground truth | confidence strips")
+    ap.add_argument("--json", help="write the metrics here")
+    args = ap.parse_args(argv)
+    model = load_weights(args.weights, "cpu")
+    report = {}
+    if args.val:
+        w, h = (int(x) for x in args.val_size.split("x"))
+        rows = []
+        for scene, gts in validation_scenes(args.val, w, h):
+            cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
+                             refs=list(gts), fusion=FusionOptions(beta=args.beta, fuse_all=False))
+            rows.append(evaluate_scene(scene, gts, cfg, model=model))
+        report["validation"] = summarize(rows)
+        report["validation"]["scenes"] = len(rows)
+    if args.scene:
+        scene, gts = load_folder(args.scene, args.max_size)
+        refs = args.refs.split(",") if args.refs else (list(scene.pairs) if scene.pairs else scene.names())
+        refs = [r for r in refs if r in gts] if gts else refs
+        cfg = DelsConfig(num_sources=args.num_sources, max_size=args.max_size, device=args.device, refs=refs,
+                         depth_hint=args.depth_hint, fusion=FusionOptions(beta=args.beta, fuse_all=False))
+        if args.previews:
+            os.makedirs(args.previews, exist_ok=True)
+        if gts:
+            report[os.path.basename(os.path.normpath(args.scene))] = evaluate_scene(
+                scene, gts, cfg, previews=args.previews, model=model)
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()
