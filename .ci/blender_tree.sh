@@ -3,8 +3,10 @@
 # and run the Blender tests of this checkout inside it.
 #
 #   .ci/blender_tree.sh            build the tree if missing, then run tests/blender in it
+#                                  (background tests, then the windowed UI session under Xvfb)
 #   .ci/blender_tree.sh build      only build/refresh the tree
 #   TREE=/path .ci/blender_tree.sh override the tree location (default /work/blender-tree)
+#   DELS_TEST_ARGS="-k NAME"       select background tests; DELS_NO_UI=1 skips the UI session
 set -euo pipefail
 TREE=${TREE:-/work/blender-tree}
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -30,13 +32,25 @@ build_tree() {
     touch "$TREE/.dels_deps_ok"
 }
 
+ensure_ui_packages() {
+    # Xvfb + Mesa for the windowed session (modal operators, Esc); optional
+    [ -f "$TREE/.dels_ui_ok" ] && return 0
+    if chroot "$TREE" sh -c "apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive \
+            apt-get install -y -q --no-install-recommends xvfb xauth libgl1-mesa-dri >/dev/null"; then
+        touch "$TREE/.dels_ui_ok"
+    else
+        echo "[blender_tree] could not install Xvfb: the UI session will be skipped"
+    fi
+}
+
 mount_proc() {
     mountpoint -q "$TREE/proc" || mount -t proc proc "$TREE/proc" || true
     mountpoint -q "$TREE/dev" || mount --bind /dev "$TREE/dev" || true
 }
 
 umount_proc() {
-    mountpoint -q "$TREE/dev" && umount "$TREE/dev" || true
+    sleep 1   # Xvfb may hold /dev a moment after it exits
+    mountpoint -q "$TREE/dev" && { umount "$TREE/dev" || umount -l "$TREE/dev"; } || true
     mountpoint -q "$TREE/proc" && umount "$TREE/proc" || true
 }
 
@@ -45,16 +59,25 @@ run_tests() {
     rm -rf "$dst"
     mkdir -p "$dst"
     # copy the checkout without caches, build outputs or the venv
-    tar -C "$HERE" --exclude=.git --exclude=__pycache__ --exclude='*.pyc' \
+    tar -C "$HERE" --exclude=.git --exclude=.venv --exclude=venv --exclude=__pycache__ --exclude='*.pyc' \
+        --exclude='*.egg-info' --exclude=./out --exclude=./training/checkpoint \
         --exclude=.pytest_cache --exclude=build --exclude=dist -cf - . | tar -C "$dst" -xf -
     mount_proc
     trap umount_proc EXIT
     chroot "$TREE" /usr/bin/env -i HOME=/root PATH=/usr/local/bin:/usr/bin:/bin \
-        LANG=C.UTF-8 DELS_TEST_TMP=/tmp/dels_tests \
-        sh -c "cd /root/checkout && blender -b --factory-startup --python-exit-code 1 \
-               --python tests/blender/run_in_blender.py -- ${DELS_TEST_ARGS:-}"
+        LANG=C.UTF-8 DELS_TEST_TMP=/tmp/dels_tests BLENDER_USER_RESOURCES=/tmp/dels_user \
+        sh -c "rm -rf /tmp/dels_user; cd /root/checkout && blender -b --factory-startup \
+               --python-exit-code 1 --python tests/blender/run_in_blender.py -- ${DELS_TEST_ARGS:-}"
+    if [ -z "${DELS_NO_UI:-}" ] && [ -z "${DELS_TEST_ARGS:-}" ] && [ -x "$TREE/usr/bin/xvfb-run" ]; then
+        chroot "$TREE" /usr/bin/env -i HOME=/root PATH=/usr/local/bin:/usr/bin:/bin \
+            LANG=C.UTF-8 BLENDER_USER_RESOURCES=/tmp/dels_user_ui \
+            sh -c "rm -rf /tmp/dels_user_ui; cd /root/checkout && timeout 600 xvfb-run -a \
+                   -s '-screen 0 1280x800x24' blender --factory-startup --enable-event-simulate \
+                   --python tests/blender/ui_session.py"
+    fi
 }
 
 build_tree
+ensure_ui_packages
 [ "$MODE" = build ] && exit 0
 run_tests

@@ -40,7 +40,7 @@ LOG = os.path.join(HERE, "logs", "train.jsonl")
 GAMMA = 0.6  # px, C-Net ground truth
 
 # progressive levels: (first step of the stage, levels searched)
-STAGES = ((0, (2,)), (500, (2, 1)), (1000, (2, 1, 0)))
+STAGES = ((0, (2,)), (300, (2, 1)), (600, (2, 1, 0)))
 
 
 def stage_levels(step: int) -> tuple[int, ...]:
@@ -81,7 +81,7 @@ class ScenePool:
 
 def er_loss(records, lines, gt_levels, visible_levels, k: int):
     """Sum over iterations of the mean CE against the ground-truth partition; also accuracy."""
-    total, n_terms, correct, count = 0.0, 0, 0.0, 0.0
+    total, n_terms, correct, count = torch.zeros(()), 0, 0.0, 0.0
     for rec in records:
         L = lines[rec.level]
         d = gt_levels[rec.level]
@@ -144,17 +144,17 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
     return loss, out
 
 
-def load_or_init(fresh: bool, device, lr: float):
-    if not fresh and os.path.isfile(BUNDLED):
-        net = load_weights(BUNDLED, device)
+def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_path: str = STATE):
+    if not fresh and os.path.isfile(weights):
+        net = load_weights(weights, device)
     else:
         torch.manual_seed(0)
         net = DelsNet(ModelConfig()).to(device)
     opt_er = torch.optim.Adam([p for n, p in net.named_parameters() if not n.startswith("cnet.")], lr=lr)
     opt_c = torch.optim.Adam(net.cnet.parameters(), lr=lr)
     state = {"step": 0, "cnet_step": 0, "seconds": 0.0, "samples": 0, "next_seed": 0}
-    if not fresh and os.path.isfile(STATE):
-        st = torch.load(STATE, map_location=device, weights_only=True)
+    if not fresh and os.path.isfile(state_path):
+        st = torch.load(state_path, map_location=device, weights_only=True)
         opt_er.load_state_dict(st["opt_er"])
         opt_c.load_state_dict(st["opt_c"])
         state.update({k: st[k] for k in state if k in st})
@@ -163,12 +163,12 @@ def load_or_init(fresh: bool, device, lr: float):
     return net, opt_er, opt_c, state
 
 
-def save_all(net, opt_er, opt_c, state, info: dict):
-    os.makedirs(os.path.dirname(STATE), exist_ok=True)
-    save_weights(net, BUNDLED, info)
-    tmp = STATE + ".tmp"
+def save_all(net, opt_er, opt_c, state, info: dict, weights: str = BUNDLED, state_path: str = STATE):
+    os.makedirs(os.path.dirname(os.path.abspath(state_path)), exist_ok=True)
+    save_weights(net, weights, info)
+    tmp = state_path + ".tmp"
     torch.save({"opt_er": opt_er.state_dict(), "opt_c": opt_c.state_dict(), **state}, tmp)
-    os.replace(tmp, STATE)
+    os.replace(tmp, state_path)
 
 
 def main(argv=None):
@@ -176,7 +176,7 @@ def main(argv=None):
     ap.add_argument("--minutes", type=float, default=0, help="stop after this wall time (0 = use --steps)")
     ap.add_argument("--steps", type=int, default=0, help="steps to run in this call")
     ap.add_argument("--batch", type=int, default=4)
-    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--lr", type=float, default=5e-4)
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=128)
     ap.add_argument("--views", type=int, default=4)
@@ -187,17 +187,20 @@ def main(argv=None):
     ap.add_argument("--fresh", action="store_true", help="start from random weights")
     ap.add_argument("--cnet-only", action="store_true", help="freeze ER-Net, train C-Net alone")
     ap.add_argument("--save-every", type=int, default=100)
+    ap.add_argument("--weights", default=BUNDLED, help="weights file to resume from and save to")
+    ap.add_argument("--state", default=STATE, help="optimiser state file beside the weights")
+    ap.add_argument("--log", default=LOG)
     args = ap.parse_args(argv)
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
     if args.threads:
         torch.set_num_threads(args.threads)
-    net, opt_er, opt_c, state = load_or_init(args.fresh, device, args.lr)
+    net, opt_er, opt_c, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state)
     net.train()
     opts = SearchOptions()
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views)
-    os.makedirs(os.path.dirname(LOG), exist_ok=True)
+    os.makedirs(os.path.dirname(os.path.abspath(args.log)), exist_ok=True)
     t_start = time.time()
     done = 0
     hist: list[dict] = []
@@ -245,11 +248,11 @@ def main(argv=None):
                         sec_per_step=round(float(np.mean([h["sec"] for h in hist[-10:]])), 2),
                         hours=round(state["seconds"] / 3600, 3), **avg)
             print(json.dumps(line), flush=True)
-            with open(LOG, "a") as f:
+            with open(args.log, "a") as f:
                 f.write(json.dumps(line) + "\n")
         if done % args.save_every == 0:
-            save_all(net, opt_er, opt_c, state, info=_info(state, device))
-    save_all(net, opt_er, opt_c, state, info=_info(state, device))
+            save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
+    save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
     print(f"saved step {state['step']} ({state['seconds'] / 3600:.2f} h of training in all)")
 
 

@@ -158,8 +158,6 @@ def camera_intrinsics(scene, obj) -> tuple[np.ndarray, int, int]:
         from ..core.errors import DelsError
         raise DelsError(f"camera '{obj.name}' is not a perspective camera")
     w, h, ax, ay = camera_size(scene, obj)
-    if cam.lens_unit == "FOV":
-        pass  # lens is kept in sync by Blender either way
     K = blender_to_intrinsics(cam.lens, cam.sensor_fit, cam.sensor_width, cam.sensor_height,
                               cam.shift_x, cam.shift_y, w, h, ax, ay)
     return K, w, h

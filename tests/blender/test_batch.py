@@ -73,3 +73,19 @@ def test_batch_process_real_core(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
     assert os.path.isfile(blend) and _ply_vertex_count(ply)[0] > 0
+
+
+def test_batch_from_photos_in_process(tmp_path):
+    """--photos: cameras solved with pycolmap, then the stand-in core; a .ply comes out."""
+    from dels_blender import batch, deps
+    from dels_blender.samples import synthetic as synth
+    if not deps.have("pycolmap"):
+        h.skip("pycolmap missing")
+    h.fresh()
+    d = synth.make_scene(str(tmp_path / "p"), n_views=5, W=320, H=240, spread=0.9)
+    ply = str(tmp_path / "p.ply")
+    with fake_core.installed():
+        assert batch.main(["--photos", d["images"], "--refs", "view_02.png", "--ply", ply,
+                           "--max-size", "64"]) == 0
+        assert fake_core.CALLS[-1][1].refs == ["view_02"]
+    assert _ply_vertex_count(ply)[0] > 100

@@ -82,3 +82,21 @@ def test_mesh_uvs_follow_the_photo():
     normals = np.empty(len(me.polygons) * 3, np.float32)
     me.polygons.foreach_get("normal", normals)
     assert (normals.reshape(-1, 3)[:, 2] < -0.99).all()
+
+
+def test_images_keep_row_0_at_the_top():
+    """numpy row 0 is the top of a photo; Blender's pixel rows start at the bottom."""
+    from dels_blender.bridge import objects as bo
+    h.fresh()
+    rgb = np.zeros((4, 6, 3), np.uint8)
+    rgb[0] = (255, 0, 0)                  # top row red
+    img = bo.image_from_rgb("oriented", rgb)
+    px = np.empty(4 * 6 * 4, np.float32)
+    img.pixels.foreach_get(px)
+    px = px.reshape(4, 6, 4)
+    assert np.allclose(px[3, :, :3], (1, 0, 0)) and np.allclose(px[0, :, :3], 0)
+    assert (bo.image_to_rgb(img) == rgb).all()
+    data = np.arange(24, dtype=np.float32).reshape(4, 6)
+    dimg = bo.image_from_data("oriented data", data)
+    dimg.pixels.foreach_get(px.ravel())
+    assert np.allclose(px.reshape(4, 6, 4)[::-1, :, 0], data)

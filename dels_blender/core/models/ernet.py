@@ -41,11 +41,12 @@ def sample_along_line(feat: torch.Tensor, center: torch.Tensor, direction: torch
 
 
 def group_correlation(ref: torch.Tensor, samples: torch.Tensor, groups: int) -> torch.Tensor:
-    """ref [B, C, H, W], samples [B, C, n, H, W] -> [B, G*n, H, W] (mean over each channel group)."""
+    """ref [B, C, H, W], samples [B, C, n, H, W] -> [B, G*n, H, W] (sum over each channel group;
+    with unit-length features the groups add up to the cosine similarity)."""
     B, C, n, H, W = samples.shape
     r = ref.view(B, groups, C // groups, 1, H, W)
     s = samples.view(B, groups, C // groups, n, H, W)
-    return (r * s).mean(2).reshape(B, groups * n, H, W)
+    return (r * s).sum(2).reshape(B, groups * n, H, W)
 
 
 def _conv(cin, cout, stride=1, k=3):
@@ -103,9 +104,13 @@ class ERNet(nn.Module):
 
     @staticmethod
     def pyramid(feat: torch.Tensor) -> list[torch.Tensor]:
-        f1 = F.avg_pool2d(feat, 2, ceil_mode=True)
-        f2 = F.avg_pool2d(f1, 2, ceil_mode=True)
-        return [feat, f1, f2]
+        """Unit-length features at U-Net scales 1, 1/2, 1/4: computed once per view, and they make
+        the correlation a cosine similarity, a matching cue that works before training has
+        shaped the features."""
+        f0 = F.normalize(feat, dim=1)
+        f1 = F.normalize(F.avg_pool2d(f0, 2, ceil_mode=True), dim=1)
+        f2 = F.normalize(F.avg_pool2d(f1, 2, ceil_mode=True), dim=1)
+        return [f0, f1, f2]
 
     @staticmethod
     def _down_line(center, direction, delta):
