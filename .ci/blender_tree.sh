@@ -11,9 +11,13 @@ set -euo pipefail
 TREE=${TREE:-/work/blender-tree}
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 MODE=${1:-test}
+# Python packages of the tree (scikit-image: training/synth.py's photo textures, so that the test
+# scenes are the same images as under the PyPI bpy module). The marker records this list; a tree
+# made with another list gets the packages installed again.
+PIP_DEPS="torch opencv-python-headless pycolmap safetensors pytest scikit-image"
 
 build_tree() {
-    if [ -x "$TREE/usr/bin/blender" ] && [ -f "$TREE/.dels_deps_ok" ]; then
+    if [ -x "$TREE/usr/bin/blender" ] && [ "$(cat "$TREE/.dels_deps_ok" 2>/dev/null)" = "$PIP_DEPS" ]; then
         echo "[blender_tree] reusing $TREE"
         return 0
     fi
@@ -27,9 +31,9 @@ build_tree() {
     cp /etc/ssl/certs/ca-certificates.crt "$TREE/etc/ssl/certs/ca-certificates.crt"
     [ -f /etc/pip.conf ] && cp /etc/pip.conf "$TREE/etc/pip.conf"
     cp /etc/resolv.conf "$TREE/etc/resolv.conf" 2>/dev/null || true
-    chroot "$TREE" python3 -m pip install -q --break-system-packages \
-        torch opencv-python-headless pycolmap safetensors pytest
-    touch "$TREE/.dels_deps_ok"
+    # shellcheck disable=SC2086
+    chroot "$TREE" python3 -m pip install -q --break-system-packages $PIP_DEPS
+    echo "$PIP_DEPS" > "$TREE/.dels_deps_ok"
 }
 
 ensure_ui_packages() {

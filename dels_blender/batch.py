@@ -6,6 +6,12 @@
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
         [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] [--threads N]
 
+The bundled sample scene, all views as references (the README's main job):
+
+    python dels_blender/batch.py -- --colmap dels_blender/samples/synth_room/sparse \\
+        --images dels_blender/samples/synth_room/images --output both \\
+        --blend out/sample.blend --ply out/sample.ply
+
 Without --colmap/--photos the cameras of the opened .blend are used. With the PyPI `bpy`
 module the same runs as `python dels_blender/batch.py -- ...`. Exits 0 on success and 1 with a
 one-line message on failure. It only drives the public operators (dels.import_colmap,

@@ -164,6 +164,14 @@ def load_folder(root: str, max_size: int):
             scene.pairs = read_pairs(p, scene.names())
             break
     gts = {}
+    npz = os.path.join(root, "depth_gt.npz")
+    if os.path.isfile(npz):  # the bundled sample: depth [V, H, W] and names [V]
+        z = np.load(npz)
+        for name, d in zip([str(n) for n in z["names"]], z["depth"]):
+            for v in scene.views:
+                if v.name == name or os.path.splitext(v.name)[0] == os.path.splitext(name)[0]:
+                    gts[v.name] = d.astype(np.float32)
+        return scene, gts
     for v in scene.views:
         stem = os.path.splitext(v.name)[0]
         npy = os.path.join(root, "depth_gt", stem + ".npy")
@@ -186,6 +194,22 @@ def validation_scenes(n: int, width: int, height: int, views: int = 5):
         yield Scene(vs, pairs={names[0]: names[1:]}), {names[0]: sc.views[0].depth}
 
 
+SAMPLE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "dels_blender", "samples",
+                      "synth_room")
+SAMPLE_PROTOCOL = dict(num_sources=4, max_size=320)
+SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "dels_blender", "core",
+                              "weights", "sample_metrics.json")
+
+
+def evaluate_sample(weights=None, model=None) -> dict:
+    """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px)."""
+    from dels_blender.core.config import DelsConfig, FusionOptions
+    scene, gts = load_folder(SAMPLE, SAMPLE_PROTOCOL["max_size"])
+    cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
+                     device="cpu", weights=weights, refs=list(gts), fusion=FusionOptions(fuse_all=False))
+    return evaluate_scene(scene, gts, cfg, model=model)
+
+
 def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from dels_blender.core.config import DelsConfig, FusionOptions
@@ -203,6 +227,8 @@ def main(argv=None):
     ap.add_argument("--depth-hint", type=float)
     ap.add_argument("--previews", help="folder for image | depth | ground truth | confidence strips")
     ap.add_argument("--json", help="write the metrics here")
+    ap.add_argument("--sample", action="store_true",
+                    help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
     args = ap.parse_args(argv)
     model = load_weights(args.weights, "cpu")
     report = {}
@@ -226,6 +252,13 @@ def main(argv=None):
         if gts:
             report[os.path.basename(os.path.normpath(args.scene))] = evaluate_scene(
                 scene, gts, cfg, previews=args.previews, model=model)
+    if args.sample:
+        report["sample"] = evaluate_sample(model=model)
+        if not args.weights:
+            keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
+                    ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
+            with open(SAMPLE_METRICS, "w") as f:
+                json.dump({"protocol": SAMPLE_PROTOCOL, "metrics": keep}, f, indent=2)
     text = json.dumps(report, indent=2)
     print(text)
     if args.json:

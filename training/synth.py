@@ -1877,6 +1877,11 @@ def sample_points3d(scene: SynthScene, num_points: int = 400, seed: int = 0, tol
     return xyz, rgb, tracks
 
 
+def _num(x) -> str:
+    """Shortest round-trip text of a number (numpy 2 scalars' repr would read 'np.float64(...)')."""
+    return repr(float(x))
+
+
 def write_scene_colmap(scene: SynthScene, out_dir: str, num_points: int = 400,
                        image_ext: str = ".png") -> str:
     """Write images/, depth_gt/*.npy (float32, metres) and sparse/{cameras,images,points3D}.txt.
@@ -1913,7 +1918,7 @@ def write_scene_colmap(scene: SynthScene, out_dir: str, num_points: int = 400,
         f.write(f"# Number of cameras: {scene.num_views}\n")
         for i, v in enumerate(scene.views, start=1):
             K = v.K
-            f.write(f"{i} PINHOLE {v.width} {v.height} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}\n")
+            f.write(f"{i} PINHOLE {v.width} {v.height} {_num(K[0, 0])} {_num(K[1, 1])} {_num(K[0, 2])} {_num(K[1, 2])}\n")
     with open(os.path.join(sp_dir, "images.txt"), "w") as f:
         f.write("# Image list with two lines of data per image:\n")
         f.write("#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n")
@@ -1924,8 +1929,8 @@ def write_scene_colmap(scene: SynthScene, out_dir: str, num_points: int = 400,
         for i, v in enumerate(scene.views, start=1):
             q = _rot_to_quat(v.cam_from_world[:3, :3])
             t = v.cam_from_world[:3, 3]
-            f.write(f"{i} {q[0]!r} {q[1]!r} {q[2]!r} {q[3]!r} {t[0]!r} {t[1]!r} {t[2]!r} {i} {names[i - 1]}\n")
-            f.write(" ".join(f"{u!r} {vv!r} {pid}" for u, vv, pid in pts2d[i - 1]) + "\n")
+            f.write(" ".join([str(i), *map(_num, q[:4]), *map(_num, t[:3]), str(i), names[i - 1]]) + "\n")
+            f.write(" ".join(f"{_num(u)} {_num(vv)} {pid}" for u, vv, pid in pts2d[i - 1]) + "\n")
     with open(os.path.join(sp_dir, "points3D.txt"), "w") as f:
         f.write("# 3D point list with one line of data per point:\n")
         f.write("#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n")
@@ -1933,7 +1938,7 @@ def write_scene_colmap(scene: SynthScene, out_dir: str, num_points: int = 400,
         f.write(f"# Number of points: {len(tracks)}, mean track length: {mean_tr}\n")
         for pid, (p, c, el) in enumerate(zip(xyz, rgb, track_idx), start=1):
             tr = " ".join(f"{a} {b}" for a, b in el)
-            f.write(f"{pid} {p[0]!r} {p[1]!r} {p[2]!r} {int(c[0])} {int(c[1])} {int(c[2])} 0 {tr}\n")
+            f.write(f"{pid} {_num(p[0])} {_num(p[1])} {_num(p[2])} {int(c[0])} {int(c[1])} {int(c[2])} 0 {tr}\n")
     return out_dir
 
 

@@ -80,8 +80,9 @@ def run_reconstruct(args) -> int:
         close()
     write_result(result, args.out)
     s = result.summary
+    peak = f", peak {s['peak_rss_gb']:.2f} GB" if s.get("peak_rss_gb") is not None else ""
     print(f"{len(result.views)} depth maps, {s['fused_points']} fused points, "
-          f"{s['seconds_total']:.1f} s, peak {s['peak_rss_gb']:.2f} GB -> {args.out}")
+          f"{s['seconds_total']:.1f} s{peak} -> {args.out}")
     return 0
 
 

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import logging
-import resource
+import sys
 import time
 import warnings
 from typing import Callable, Optional
@@ -35,8 +35,15 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _peak_rss_gb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+def _peak_rss_gb() -> Optional[float]:
+    """Peak resident memory of this process in GiB (3 decimals), None where the platform does
+    not tell (no `resource` module, e.g. Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss   # KiB on Linux, bytes on macOS
+    return round(peak / (1024 ** 3 if sys.platform == "darwin" else 1024 ** 2), 3)
 
 
 def _image_tensor(view: View, device) -> torch.Tensor:
@@ -154,7 +161,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
         initial_depth={r: d0 for r, _, d0 in plan},
         seconds_per_view={v.name: round(v.seconds, 3) for v in results},
         seconds_total=round(time.time() - t_start, 3),
-        peak_rss_gb=round(_peak_rss_gb(), 3),
+        peak_rss_gb=_peak_rss_gb(),
         peak_cuda_gb=round(torch.cuda.max_memory_allocated() / 1024 ** 3, 3) if device.type == "cuda" else None,
         points_per_view={v.name: len(v.points) for v in results},
         fused_points=len(fused) if fused is not None else 0,

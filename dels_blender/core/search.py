@@ -114,9 +114,10 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
                 raise Cancelled()
             logits = classify(j, L, E, delta)
             with torch.no_grad():
-                prob = torch.softmax(logits.detach().float(), 1)
-                label = prob.argmax(1)
-                ent_level += entropy(prob) / n_it
+                lg = logits.detach().float()
+                label = lg.argmax(1)
+                logp = torch.log_softmax(lg, 1)
+                ent_level -= (logp.exp() * logp).sum(1) / n_it
                 if record:
                     records.append(IterationRecord(j, logits, E.detach().clone(), delta.clone(), active.clone()))
                 inner = (label >= 1) & (label <= k - 2)

@@ -125,19 +125,15 @@ def test_dependency_status_and_install_command():
 def _reconstruct_with(module, tmp_path):
     """The installed extension (its own copy of the core, relative imports) runs end to end."""
     from dels_blender import deps
-    prefs = bpy.context.preferences.addons[module].preferences
     d = h.import_synth(tmp_path)
     assert len([o for o in bpy.context.scene.objects if o.type == "CAMERA"]) == len(d["names"])
     if not deps.have("torch"):
         return
-    prefs.weights_path = h.random_weights(tmp_path)
-    prefs.device, prefs.threads = "cpu", 1
-    s = bpy.context.scene.dels_settings
-    s.max_size, s.num_sources, s.beta = 48, 1, 0.0
-    h.select_only(["view_01"])
+    h.fast_core(bpy.context.scene, max_size=48, prefs_module=module)
+    h.select_only(["view_001"])
     assert bpy.ops.dels.reconstruct() == {"FINISHED"}
     coll = bpy.data.collections["DELS Reconstruction"]
-    assert len(coll.objects["DELS points view_01"].data.vertices) > 0
+    assert len(coll.objects["DELS points view_001"].data.vertices) > 0
     mods = [m for m in sys.modules if m.startswith(module + ".core.pipeline")]
     assert mods, "the extension's own core ran"
 

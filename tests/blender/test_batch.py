@@ -5,7 +5,6 @@ import sys
 
 import bpy
 
-from . import fake_core
 from . import harness as h
 
 
@@ -18,20 +17,27 @@ def _ply_vertex_count(path):
     return 0, head
 
 
+def _fast(weights):
+    return ["--max-size", "48", "--sources", "1", "--iterations", "fast", "--device", "cpu",
+            "--threads", "1", "--weights", weights]
+
+
 def test_batch_main_in_process(tmp_path):
     from dels_blender import batch
-    from dels_blender.samples import synthetic as synth
     h.fresh()
-    d = synth.make_scene(str(tmp_path / "s"))
+    d = h.synth_scene(tmp_path / "s")
     blend, ply = str(tmp_path / "out" / "r.blend"), str(tmp_path / "out" / "r.ply")
-    with fake_core.installed():
-        code = batch.main(["--colmap", d["sparse"], "--images", d["images"],
-                           "--refs", "view_00.png,view_02", "--blend", blend, "--ply", ply,
-                           "--max-size", "48", "--output", "both"])
-        assert code == 0
-        assert fake_core.CALLS[-1][1].refs == ["view_00", "view_02"]
+    code = batch.main(["--colmap", d["sparse"], "--images", d["images"],
+                       "--refs", "view_000.png,view_002", "--blend", blend, "--ply", ply,
+                       "--output", "both", *_fast(h.random_weights())])
+    assert code == 0
+    coll = bpy.data.collections["DELS Reconstruction"]
+    summ = h.summary(coll)
+    assert summ["refs"] == ["view_000", "view_002"]
     n, head = _ply_vertex_count(ply)
-    assert n > 1000 and "red" in head, head
+    # the .ply holds the fused cloud when there is one, else all the per-view points
+    expect = summ["fused_points"] or sum(summ["points_per_view"].values())
+    assert n == expect > 0 and "red" in head, head
     assert os.path.isfile(blend)
     assert batch.main(["--colmap", d["sparse"], "--refs", "nope.png"]) == 1
     assert batch.main(["--colmap", str(tmp_path / "missing")]) == 1
@@ -55,37 +61,33 @@ def test_batch_process_exits_nonzero_on_failure(tmp_path):
     assert not os.path.exists(tmp_path / "x.ply")
 
 
-def test_batch_process_real_core(tmp_path):
-    """The full headless job as a separate process with the real core (random weights until
-    the trained ones are bundled)."""
+def test_batch_process_on_the_bundled_sample(tmp_path):
+    """The README's main job as its own process on the shipped sample (small settings, random
+    weights): the .blend and the .ply come out."""
     from dels_blender import deps
-    from dels_blender.samples import synthetic as synth
     if not deps.have("torch"):
         h.skip("torch missing")
-    d = synth.make_scene(str(tmp_path / "s"))
-    weights = h.random_weights(tmp_path)
     blend, ply = str(tmp_path / "r.blend"), str(tmp_path / "r.ply")
-    r = subprocess.run(_blender_cmd(["--colmap", d["sparse"], "--images", d["images"],
-                                     "--refs", "view_01.png", "--blend", blend, "--ply", ply,
-                                     "--max-size", "64", "--sources", "2", "--beta", "0",
-                                     "--device", "cpu", "--threads", "1", "--weights", weights,
-                                     "--iterations", "fast"]),
+    r = subprocess.run(_blender_cmd(["--colmap", os.path.join(h.SAMPLE, "sparse"),
+                                     "--images", os.path.join(h.SAMPLE, "images"),
+                                     "--refs", "view_001.png", "--blend", blend, "--ply", ply,
+                                     "--output", "both", *_fast(h.random_weights())]),
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
     assert os.path.isfile(blend) and _ply_vertex_count(ply)[0] > 0
+    assert "'DELS Reconstruction' with 3 objects" in r.stdout, r.stdout[-2000:]
 
 
 def test_batch_from_photos_in_process(tmp_path):
-    """--photos: cameras solved with pycolmap, then the stand-in core; a .ply comes out."""
+    """--photos: cameras solved with pycolmap, then the core; a .ply comes out."""
     from dels_blender import batch, deps
-    from dels_blender.samples import synthetic as synth
     if not deps.have("pycolmap"):
         h.skip("pycolmap missing")
     h.fresh()
-    d = synth.make_scene(str(tmp_path / "p"), n_views=5, W=320, H=240, spread=0.9)
+    d = h.synth_scene(tmp_path / "p", **h.SOLVABLE)
     ply = str(tmp_path / "p.ply")
-    with fake_core.installed():
-        assert batch.main(["--photos", d["images"], "--refs", "view_02.png", "--ply", ply,
-                           "--max-size", "64"]) == 0
-        assert fake_core.CALLS[-1][1].refs == ["view_02"]
+    assert batch.main(["--photos", d["images"], "--refs", "view_002.png", "--ply", ply,
+                       *_fast(h.random_weights())]) == 0
+    coll = bpy.data.collections["DELS Reconstruction"]
+    assert h.summary(coll)["refs"] == ["view_002"]
     assert _ply_vertex_count(ply)[0] > 100

@@ -113,8 +113,7 @@ def test_import_bad_inputs_report_one_line(tmp_path):
     with h.expect_error(""):
         bpy.ops.dels.import_colmap(directory=str(empty), image_directory=str(empty))
     # a photo missing from the image folder
-    from dels_blender.samples import synthetic as synth
-    d = synth.make_scene(str(tmp_path / "s"))
+    d = h.synth_scene(tmp_path / "s")
     os.remove(os.path.join(d["images"], d["names"][1]))
     with h.expect_error("not found"):
         bpy.ops.dels.import_colmap(directory=d["sparse"], image_directory=d["images"])

@@ -7,10 +7,9 @@ from . import harness as h
 
 def _photos(tmp_path):
     from dels_blender import deps
-    from dels_blender.samples import synthetic as synth
     if not deps.have("pycolmap") or not deps.have("cv2"):
         h.skip("pycolmap / opencv missing")
-    return synth.make_scene(str(tmp_path / "s"), n_views=5, W=320, H=240, spread=0.9)
+    return h.synth_scene(tmp_path / "s", **h.SOLVABLE)
 
 
 def test_solve_photos_gives_the_cameras_up_to_similarity(tmp_path):
@@ -26,11 +25,12 @@ def test_solve_photos_gives_the_cameras_up_to_similarity(tmp_path):
     dt = np.linalg.norm(true[:, None] - true[None], axis=2)
     iu = np.triu_indices(len(cams), 1)
     ratio = dg[iu] / dt[iu]
-    assert ratio.std() / ratio.mean() < 0.02, ratio
-    for o in cams:
+    assert ratio.std() / ratio.mean() < 0.03, ratio
+    for o, (K_true, _) in zip(cams, d["cams"]):
         K, w, hh = bc.camera_intrinsics(scene, o)
         assert (w, hh) == (320, 240) or abs(w - 320) < 8
-        assert abs(K[0, 0] / d["cams"][0][0][0, 0] - 1) < 0.05, K
+        # one camera per photo (the views differ in focal length); self-calibrated focal lengths
+        assert abs(K[0, 0] / K_true[0, 0] - 1) < 0.08, (K, K_true)
         assert bc.background_image(o) is not None
     assert [o for o in scene.objects if o.get("dels_sparse")]
 

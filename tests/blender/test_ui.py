@@ -144,7 +144,6 @@ def test_modal_job_esc_cancels_and_errors_are_one_line():
 def test_panels_draw(tmp_path):
     from dels_blender import panels
     from dels_blender import deps
-    from . import fake_core
     scene = h.fresh()
     for missing in (set(), {"torch"}):
         deps.SIMULATE_MISSING.clear()
@@ -157,9 +156,8 @@ def test_panels_draw(tmp_path):
     h.import_synth(tmp_path)
     cam = [o for o in scene.objects if o.type == "CAMERA"][0]
     h.select_only([cam.name])
-    scene.dels_settings.max_size = 48
-    with fake_core.installed():
-        bpy.ops.dels.reconstruct()
+    h.fast_core(scene, max_size=48)
+    assert bpy.ops.dels.reconstruct() == {"FINISHED"}
     log = []
     panels.VIEW3D_PT_dels_preview.draw(types.SimpleNamespace(layout=_Rec(log)), bpy.context)
     ops = [a[0] for name, a, k in log if name == "operator"]

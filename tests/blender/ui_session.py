@@ -51,17 +51,12 @@ def wait_done(timeout=300):
 
 
 def session():
-    import pathlib
-    from dels_blender.samples import synthetic
     h.enable()
-    prefs = bpy.context.preferences.addons[h.ADDON].preferences
-    prefs.device, prefs.threads = "cpu", 1
-    prefs.weights_path = h.random_weights(pathlib.Path(TMP))
-    d = synthetic.make_scene(os.path.join(TMP, "s"), n_views=4, W=96, H=72)
+    d = h.synth_scene(os.path.join(TMP, "s"))
     bpy.ops.dels.import_colmap(directory=d["sparse"], image_directory=d["images"])
-    s = bpy.context.scene.dels_settings
-    s.max_size, s.num_sources, s.beta = 64, 2, 0.0
-    h.select_only(["view_01", "view_02"])
+    s = h.fast_core(bpy.context.scene, sources=2)
+    s.iterations, s.beta = "paper", 0.0
+    h.select_only(["view_001", "view_002"])
     with bpy.context.temp_override(**view3d()):
         bpy.ops.ed.undo_push(message="setup")   # script-run operators made no undo step of their own
 
@@ -83,7 +78,7 @@ def session():
     if shot:
         v = view3d()
         v["area"].spaces.active.show_region_ui = True
-        cam = bpy.context.scene.objects["view_02"]
+        cam = bpy.context.scene.objects["view_002"]
         bpy.context.view_layer.objects.active = cam
         bpy.context.scene.camera = cam
         ui = next(r for r in v["area"].regions if r.type == "UI")
@@ -101,7 +96,7 @@ def session():
         yield 0.5
         ui.tag_redraw()
         with bpy.context.temp_override(**v):
-            bpy.ops.dels.use_camera(camera="view_02")
+            bpy.ops.dels.use_camera(camera="view_002")
             bpy.ops.dels.show_depth(kind="DEPTH")
         yield 1.0
         import shutil
@@ -131,11 +126,11 @@ def session():
     yield 0.2
     assert "DELS Reconstruction" in bpy.data.collections, "redo did not bring the result back"
     results.append(("undo / redo of a reconstruction", True, "ok"))
-    h.select_only(["view_01", "view_02"])
+    h.select_only(["view_001", "view_002"])
 
     # 2. Esc during a run leaves the scene as it was
     before = h.snapshot()
-    s.num_sources = 3
+    s.num_sources, s.max_size, s.iterations = 3, 96, "thorough"    # long enough to press Esc
     with bpy.context.temp_override(**view3d()):
         bpy.ops.dels.reconstruct("INVOKE_DEFAULT")
     while state()["fraction"] <= 0.0 and state()["running"]:
@@ -154,7 +149,7 @@ def session():
     # 3. solve photos interactively
     from dels_blender import deps
     if deps.have("pycolmap"):
-        p = synthetic.make_scene(os.path.join(TMP, "p"), n_views=5, W=320, H=240, spread=0.9)
+        p = h.synth_scene(os.path.join(TMP, "p"), **h.SOLVABLE)
         n_before = len([o for o in bpy.data.objects if o.type == "CAMERA"])
         with bpy.context.temp_override(**view3d()):
             res = bpy.ops.dels.solve_photos("INVOKE_DEFAULT", directory=p["images"])

@@ -29,14 +29,18 @@ def sample_along_line(feat: torch.Tensor, center: torch.Tensor, direction: torch
     B, C, Hs, Ws = feat.shape
     _, _, H, W = center.shape
     steps = (torch.arange(n, device=feat.device, dtype=feat.dtype) - (n - 1) / 2) * 0.5  # [n]
-    off = steps.view(1, n, 1, 1) * delta.unsqueeze(1)  # [B, n, H, W]
-    pos = center.unsqueeze(2) + direction.unsqueeze(2) * off.unsqueeze(1)  # [B, 2, n, H, W]
-    gx = pos[:, 0] * (2.0 / Ws) - 1.0
-    gy = pos[:, 1] * (2.0 / Hs) - 1.0
-    inb = ((gx.abs() < 1) & (gy.abs() < 1)).to(feat.dtype)  # [B, n, H, W]
+    # normalised grid coordinates g = a + b * step, per pixel a and b (few passes over n*H*W)
+    scale = torch.tensor([2.0 / Ws, 2.0 / Hs], device=feat.device, dtype=feat.dtype).view(1, 2, 1, 1)
+    a = center * scale - 1.0                                  # [B, 2, H, W]
+    b = direction * scale * delta.unsqueeze(1)                # [B, 2, H, W]
+    grid = torch.empty(B, n, H, W, 2, device=feat.device, dtype=feat.dtype)
+    torch.addcmul(a[:, 0].unsqueeze(1), b[:, 0].unsqueeze(1), steps.view(1, n, 1, 1), out=grid[..., 0])
+    torch.addcmul(a[:, 1].unsqueeze(1), b[:, 1].unsqueeze(1), steps.view(1, n, 1, 1), out=grid[..., 1])
+    inb = (grid.abs().amax(-1) < 1).to(feat.dtype)            # [B, n, H, W]
     # far-off positions (lines leaving the image) are clamped: grid_sample needs finite input
-    grid = torch.stack([gx, gy], dim=-1).reshape(B, n * H, W, 2).clamp(-2.0, 2.0)
-    s = F.grid_sample(feat, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    grid.clamp_(-2.0, 2.0)
+    s = F.grid_sample(feat, grid.view(B, n * H, W, 2), mode="bilinear", padding_mode="zeros",
+                      align_corners=False)
     return s.view(B, C, n, H, W), inb
 
 

@@ -1,0 +1,1 @@
+"""DELS-MVS core: pure numpy/torch multi-view stereo (no bpy); import its submodules directly."""
