@@ -135,7 +135,7 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
         conf_t = net.cnet(res.entropy.detach().unsqueeze(1))[:, 0]
         l_c = (F.binary_cross_entropy(conf_t.clamp(1e-6, 1 - 1e-6), c_gt, reduction="none") * m).sum() / m.sum().clamp_min(1)
         loss = loss + l_c
-        out["c_loss"] = float(l_c)
+        out["c_loss"] = float(l_c.detach())
     with torch.no_grad():
         mv = m & vis[j]
         out["epi<1px"] = float(((err < 2.0 ** -j) & mv).sum() / mv.sum().clamp_min(1))  # 1 px of level 0
@@ -155,8 +155,11 @@ def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_p
     state = {"step": 0, "cnet_step": 0, "seconds": 0.0, "samples": 0, "next_seed": 0}
     if not fresh and os.path.isfile(state_path):
         st = torch.load(state_path, map_location=device, weights_only=True)
-        opt_er.load_state_dict(st["opt_er"])
-        opt_c.load_state_dict(st["opt_c"])
+        try:
+            opt_er.load_state_dict(st["opt_er"])
+            opt_c.load_state_dict(st["opt_c"])
+        except (ValueError, KeyError) as e:  # the parameter set changed (architecture version)
+            print(f"optimiser state not reused ({e}); Adam restarts, step counter kept")
         state.update({k: st[k] for k in state if k in st})
         for g in opt_er.param_groups + opt_c.param_groups:
             g["lr"] = lr

@@ -10,7 +10,7 @@ from .cnet import CNet
 from .ernet import ERNet, sample_along_line
 from .fpn import FeaturePyramid
 
-ARCH_VERSION = 1
+ARCH_VERSION = 2  # 2: correlation-profile skip to the partition logits
 
 
 @dataclass

@@ -71,10 +71,25 @@ class LineLevel(nn.Module):
         self.mask = nn.Conv2d(NUM_SAMPLES, out_ch, 1, bias=False)
 
     def forward(self, ref, src, center, direction, delta):
+        """-> (projection [B, out_ch, H, W], correlation [B, G*n, H, W])."""
         s, inb = sample_along_line(src, center, direction, delta)
         B, C, n, H, W = s.shape
         corr = group_correlation(ref, s, self.groups)
-        return self.deform(s.view(B, C * n, H, W)) + self.corr(corr) + self.mask(inb)
+        return self.deform(s.view(B, C * n, H, W)) + self.corr(corr) + self.mask(inb), corr
+
+
+def partition_pooling(k: int, n: int = NUM_SAMPLES) -> torch.Tensor:
+    """[k, n]: averages the samples that fall in each partition. Samples are δ/2 apart, so the
+    inner partition l spans samples 2l..2l+2 (its start, mid and end points); the outer ones take
+    the samples beyond the inner borders."""
+    P = torch.zeros(k, n)
+    for l in range(1, k - 1):
+        P[l, 2 * l:2 * l + 3] = 1.0 / 3.0
+    centre = (n - 1) // 2
+    lo, hi = centre - (k - 2), centre + (k - 2)  # the inner borders' samples
+    P[0, :lo] = 1.0 / max(lo, 1)
+    P[k - 1, hi + 1:] = 1.0 / max(n - hi - 1, 1)
+    return P
 
 
 class ERNet(nn.Module):
@@ -105,6 +120,12 @@ class ERNet(nn.Module):
         self.up0 = nn.Conv2d(c1, c0, 1)
         self.dec0 = _conv(c0, c0)
         self.head = nn.Conv2d(c0, k, 1)
+        # Skip from the correlation profile straight to the partition logits: the partition whose
+        # samples match best wins from the first step on, and the U-Net learns the corrections
+        # (occlusions, weak texture, outer decisions). A fixed pooling and one learned gain.
+        self.register_buffer("pool", partition_pooling(k), persistent=False)
+        self.prior_gain = nn.Parameter(torch.tensor(10.0))
+        self.groups = groups
 
     @staticmethod
     def pyramid(feat: torch.Tensor) -> list[torch.Tensor]:
@@ -131,11 +152,15 @@ class ERNet(nn.Module):
         r0, r1, r2 = ref_pyr
         s0, s1, s2 = src_pyr
         ctx = self.context(ref_pyr) if ctx is None else ctx
-        x0 = self.enc0(self.act(self.line0(r0, s0, center, direction, delta) + ctx))
+        l0, corr0 = self.line0(r0, s0, center, direction, delta)
+        x0 = self.enc0(self.act(l0 + ctx))
         c1, d1, dl1 = self._down_line(center, direction, delta)
-        x1 = self.enc1(self.act(self.line1(r1, s1, c1, d1, dl1) + self.down1(x0)))
+        x1 = self.enc1(self.act(self.line1(r1, s1, c1, d1, dl1)[0] + self.down1(x0)))
         c2, d2, dl2 = self._down_line(c1, d1, dl1)
-        x2 = self.enc2(self.act(self.line2(r2, s2, c2, d2, dl2) + self.down2(x1)))
+        x2 = self.enc2(self.act(self.line2(r2, s2, c2, d2, dl2)[0] + self.down2(x1)))
         y1 = self.dec1(torch.cat([F.interpolate(x2, size=x1.shape[-2:], mode="nearest"), x1], 1))
         y0 = self.dec0(self.act(F.interpolate(self.up0(y1), size=x0.shape[-2:], mode="nearest") + x0))
-        return self.head(y0)
+        B, _, H, W = corr0.shape
+        profile = corr0.view(B, self.groups, NUM_SAMPLES, H, W).sum(1)  # cosine similarity per sample
+        prior = torch.einsum("kn,bnhw->bkhw", self.pool, profile)
+        return self.head(y0) + self.prior_gain * prior
