@@ -137,7 +137,9 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
         depth = L.residual_to_depth(E)
         # ΔD of the final partition: the width it was chosen at, not the halved next one
         ddepth = L.depth_interval(E, delta_last)
-        valid = L.valid & torch.isfinite(depth) & (depth > 0)
+        # an estimate pinned at an end of the line (depth 0 or infinity) walked off it: no match
+        inside = (E - L.E_lo > 0.5 * delta_last) & (L.E_hi - E > 0.5 * delta_last)
+        valid = L.valid & torch.isfinite(depth) & (depth > 0) & inside
         depth = torch.where(valid, depth, torch.zeros_like(depth))
         ent = torch.where(last_outer, torch.full_like(ent_sum, max_entropy * len(levels)), ent_sum)
     return SearchResult(levels[-1], E, delta_last, depth, ddepth, ent, last_outer, valid, records)
