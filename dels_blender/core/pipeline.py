@@ -17,7 +17,7 @@ from .fusion import fuse_candidates, fuse_views, view_points
 from .initial_depth import initial_depth
 from .io.images import prepare_view
 from .models import DelsNet
-from .results import ReconstructionResult, ViewResult
+from .results import PointCloud, ReconstructionResult, ViewResult
 from .scene import Scene, View
 from .view_selection import select_sources
 from .weights_io import load_weights
@@ -167,5 +167,4 @@ def reconstruct(scene: Scene, config: DelsConfig,
         fused_points=len(fused) if fused is not None else 0,
         resolution={v.name: [int(v.depth.shape[1]), int(v.depth.shape[0])] for v in results},
     )
-    from .results import PointCloud
     return ReconstructionResult(results, fused if fused is not None else PointCloud.empty(), summary)

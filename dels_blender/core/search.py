@@ -40,9 +40,10 @@ def partition_shift(label: torch.Tensor, delta: torch.Tensor, k: int) -> torch.T
     return o_left + (label.to(delta.dtype) - 1) * delta + 0.5 * delta
 
 
-def entropy(prob: torch.Tensor) -> torch.Tensor:
-    """Pixel-wise entropy of partition probabilities [B, K, H, W] -> [B, H, W]."""
-    return -(prob * torch.log(prob.clamp_min(1e-12))).sum(1)
+def entropy_from_logits(logits: torch.Tensor) -> torch.Tensor:
+    """Pixel-wise entropy of the partition probabilities softmax(logits [B, K, H, W]) -> [B, H, W]."""
+    logp = torch.log_softmax(logits, 1)
+    return -(logp.exp() * logp).sum(1)
 
 
 @dataclass
@@ -116,8 +117,7 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
             with torch.no_grad():
                 lg = logits.detach().float()
                 label = lg.argmax(1)
-                logp = torch.log_softmax(lg, 1)
-                ent_level -= (logp.exp() * logp).sum(1) / n_it
+                ent_level += entropy_from_logits(lg) / n_it
                 if record:
                     records.append(IterationRecord(j, logits, E.detach().clone(), delta.clone(), active.clone()))
                 inner = (label >= 1) & (label <= k - 2)
