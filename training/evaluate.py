@@ -90,12 +90,11 @@ def fscore(est_pts, gt_pts, tau, seed=0, cap=300_000) -> tuple[float, float, flo
     return (2 * P * R / (P + R) if P + R > 0 else 0.0), P, R
 
 
-def per_source_metrics(vr, gt, scene_views) -> list[dict]:
+def per_source_metrics(vr, gt) -> list[dict]:
     """Epipolar error shares and AUC for each source estimate of one reference."""
     out = []
     for c in vr.candidates:
-        src = scene_views[c["source"]]
-        err = epipolar_error(c["depth"], gt, vr.K, vr.cam_from_world, src.K, src.cam_from_world)
+        err = epipolar_error(c["depth"], gt, vr.K, vr.cam_from_world, c["K"], c["cam_from_world"])
         V = gt > 0
         lab = err[V] < GAMMA
         out.append({"epi<1px": float((err[V] < 1).mean()), "epi<3px": float((err[V] < 3).mean()),
@@ -108,14 +107,12 @@ def summarize(rows: list[dict]) -> dict:
     return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
 
 
-def evaluate_scene(scene, gts: dict, cfg, weights=None, previews=None, model=None) -> dict:
+def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None) -> dict:
     """Run the pipeline on the scene's references (cfg.refs) and score against gts {name: depth}."""
     from dels_blender.core.pipeline import reconstruct
-    from dels_blender.core.io.images import prepare_view
     t = time.time()
     res = reconstruct(scene, cfg, keep_candidates=True, model=model)
     secs = time.time() - t
-    prepared = {}
     per_view, per_src = [], []
     est_pts, gt_pts = [], []
     for vr in res.views:
@@ -126,10 +123,7 @@ def evaluate_scene(scene, gts: dict, cfg, weights=None, previews=None, model=Non
         else:
             gt_r = gt
         per_view.append(depth_metrics(vr.depth, gt_r))
-        for s in vr.sources:
-            if s not in prepared:
-                prepared[s] = prepare_view(scene.view(s), cfg.max_size)
-        per_src += per_source_metrics(vr, gt_r, prepared)
+        per_src += per_source_metrics(vr, gt_r)
         est_pts.append(backproject_world(vr.depth, vr.K, vr.cam_from_world, (vr.depth > 0) & (gt_r > 0)))
         gt_pts.append(backproject_world(gt_r, vr.K, vr.cam_from_world, gt_r > 0))
         if previews:
@@ -152,7 +146,7 @@ def evaluate_scene(scene, gts: dict, cfg, weights=None, previews=None, model=Non
     return out
 
 
-def load_folder(root: str, max_size: int):
+def load_folder(root: str):
     """A scene folder: sparse/ + images/ + depth_gt/ (16-bit PNG in mm, or .npy in model units),
     pairs.txt / pair.txt if present."""
     import cv2
@@ -204,7 +198,7 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 def evaluate_sample(weights=None, model=None) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px)."""
     from dels_blender.core.config import DelsConfig, FusionOptions
-    scene, gts = load_folder(SAMPLE, SAMPLE_PROTOCOL["max_size"])
+    scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), fusion=FusionOptions(fuse_all=False))
     return evaluate_scene(scene, gts, cfg, model=model)
@@ -242,7 +236,7 @@ def main(argv=None):
         report["validation"] = summarize(rows)
         report["validation"]["scenes"] = len(rows)
     if args.scene:
-        scene, gts = load_folder(args.scene, args.max_size)
+        scene, gts = load_folder(args.scene)
         refs = args.refs.split(",") if args.refs else (list(scene.pairs) if scene.pairs else scene.names())
         refs = [r for r in refs if r in gts] if gts else refs
         cfg = DelsConfig(num_sources=args.num_sources, max_size=args.max_size, device=args.device, refs=refs,

@@ -109,10 +109,9 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
     B, _, H, W = batch["ref"].shape
     both = torch.cat([batch["ref"], batch["src"]], 0)
     with torch.set_grad_enabled(train_er):
-        feats = net.fpn(both)
-    from dels_blender.core.models import ERNet
-    ref = ViewFeatures([ERNet.pyramid(f[:B]) for f in feats])
-    src = ViewFeatures([ERNet.pyramid(f[B:]) for f in feats])
+        feats = ViewFeatures.compute(net, both)
+    ref = ViewFeatures([[x[:B] for x in p] for p in feats.pyr])
+    src = ViewFeatures([[x[B:] for x in p] for p in feats.pyr])
     lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W), batch["depth0"], levels)
     gt = level_depths(batch["depth"])
     vis = visible_at_levels(batch["visible"])

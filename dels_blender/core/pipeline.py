@@ -143,7 +143,8 @@ def reconstruct(scene: Scene, config: DelsConfig,
                             list(srcs), time.time() - t0, pts)
             if keep_candidates:
                 vr.candidates = [dict(source=s, depth=d.float().cpu().numpy(), confidence=c.float().cpu().numpy(),
-                                      delta_depth=dd.float().cpu().numpy())
+                                      delta_depth=dd.float().cpu().numpy(), K=prepared[s].K.copy(),
+                                      cam_from_world=prepared[s].cam_from_world.copy())
                                  for s, d, c, dd in zip(srcs, cand_d, cand_c, cand_dd)]
             results.append(vr)
             log.info("%s: %.1f s, %d points", r, time.time() - t0, len(pts))

@@ -44,7 +44,8 @@ class ViewResult:
     seconds: float
     points: PointCloud = field(default_factory=PointCloud.empty)
     # per-source estimates before fusion, kept only on request (evaluation): dicts with
-    # source, depth [H, W], confidence [H, W], delta_depth [H, W]
+    # source, depth [H, W], confidence [H, W], delta_depth [H, W], the source's K and cam_from_world
+    # at the processed resolution
     candidates: list = field(default_factory=list)
 
     @property
