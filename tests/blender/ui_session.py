@@ -126,6 +126,9 @@ def session():
     yield 0.2
     assert "DELS Reconstruction" in bpy.data.collections, "redo did not bring the result back"
     results.append(("undo / redo of a reconstruction", True, "ok"))
+    # undo/redo rebuilt every ID: Python references from before (the settings `s`) now point at
+    # freed memory, and writing through them crashed Blender (SIGSEGV in PyObject_SetAttr)
+    s = bpy.context.scene.dels_settings
     h.select_only(["view_001", "view_002"])
 
     # 2. Esc during a run leaves the scene as it was
