@@ -48,10 +48,70 @@ def test_sampling_along_line_hits_the_right_pixels():
     center = torch.tensor([[[[8.5]], [[4.5]]]])  # pixel (8, 4) centre
     direction = torch.tensor([[[[1.0]], [[0.0]]]])
     s, inb = sample_along_line(feat, center, direction, torch.tensor([[[2.0]]]))
-    # δ = 2: samples one pixel apart, sample 12 at the centre
-    vals = s[0, 0, :, 0, 0]
+    # δ = 2: samples one pixel apart, sample 12 at the centre; layout [N, C, P, n]
+    vals = s[0, 0, 0]
     assert vals[12] == 4 * 16 + 8 and vals[13] == 4 * 16 + 9 and vals[11] == 4 * 16 + 7
-    assert inb[0, :, 0, 0].sum() < 25  # the outer samples leave the 16-px image
+    # x = 8.5 + (i - 12) lies in the 16-px image for i = 4..19 only
+    assert inb[0, 0, 0].tolist() == [0.0] * 4 + [1.0] * 16 + [0.0] * 5
+
+
+def _line_level_reference(level, ref, src, center, direction, delta):
+    """LineLevel as its docstring defines it: 1x1 convolutions over the channel-first samples
+    [C*n], the group correlations [G*n] and the mask [n], each sample taken by its own
+    grid_sample at centre + (i - 12) δ/2 along the direction."""
+    B, C, Hs, Ws = src.shape
+    G = level.groups
+    samples, masks = [], []
+    for i in range(25):
+        p = center + direction * (delta.unsqueeze(1) * (i - 12) * 0.5)
+        g = torch.stack([p[:, 0] * 2 / Ws - 1, p[:, 1] * 2 / Hs - 1], -1)
+        masks.append(((g.abs() < 1).all(-1)).float())
+        samples.append(torch.nn.functional.grid_sample(src, g, align_corners=False))
+    s = torch.stack(samples, 2)                                    # [B, C, n, H, W]
+    corr = (ref.unsqueeze(2) * s).view(B, G, C // G, 25, *s.shape[-2:]).sum(2)   # [B, G, n, H, W]
+    x_def = s.reshape(B, C * 25, *s.shape[-2:])
+    x_cor = corr.reshape(B, G * 25, *s.shape[-2:])
+    y = level.deform(x_def) + level.corr(x_cor) + level.mask(torch.stack(masks, 1))
+    return y, corr.sum(1)
+
+
+@pytest.mark.parametrize("batch,threads", [(1, 1), (1, 2), (2, 2), (1, 3)])
+def test_line_level_equals_its_convolution_form(batch, threads):
+    """The fast layout (grid_sample's own output order, per-channel matrix products, rows cut
+    over the threads) computes exactly the 1x1 convolutions over concatenated samples."""
+    from dels_blender.core.models.ernet import LineLevel
+    torch.manual_seed(3)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        level = LineLevel(8, 4, 16)
+        H, W = 12, 10
+        ref = torch.nn.functional.normalize(torch.randn(batch, 8, H, W), dim=1)
+        src = torch.randn(batch, 8, 14, 18).contiguous(memory_format=torch.channels_last)
+        center = torch.rand(batch, 2, H, W) * torch.tensor([18.0, 14.0]).view(1, 2, 1, 1)
+        ang = torch.rand(batch, H, W) * 6.3
+        direction = torch.stack([ang.cos(), ang.sin()], 1)
+        delta = torch.rand(batch, H, W) * 3 + 0.5
+        with torch.no_grad():
+            y, profile = level(ref, src, center, direction, delta)
+            y_ref, profile_ref = _line_level_reference(level, ref, src, center, direction, delta)
+        assert torch.allclose(y, y_ref, atol=1e-5), (y - y_ref).abs().max()
+        assert torch.allclose(profile, profile_ref.permute(0, 2, 3, 1), atol=1e-5)
+        # and the same gradients (training runs the fast form too)
+        src.requires_grad_(True)
+        probe = torch.randn(y.shape)
+        grads = []
+        for fn in (level, lambda *a: _line_level_reference(level, *a)):
+            level.zero_grad()
+            src.grad = None
+            out, prof = fn(ref, src, center, direction, delta)
+            prof = prof if prof.shape[-1] == 25 else prof.permute(0, 2, 3, 1)
+            ((out * probe).sum() + prof.square().sum()).backward()
+            grads.append([src.grad.clone()] + [p.grad.clone() for p in level.parameters()])
+        for g, g_ref in zip(*grads):
+            assert torch.allclose(g, g_ref, atol=1e-4), (g - g_ref).abs().max()
+    finally:
+        torch.set_num_threads(old)
 
 
 def test_gradients_reach_every_trained_part():

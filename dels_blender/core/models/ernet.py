@@ -18,39 +18,70 @@ import torch.nn.functional as F
 NUM_SAMPLES = 25  # 5 x 5 deformable kernel
 
 
+def _row_chunks(B: int, H: int, device: torch.device) -> int:
+    """How many pieces to cut a B == 1 sampling into: grid_sample's CPU kernel runs one thread
+    per batch item, so a single image would use one core (measured 2x slower on 2 cores)."""
+    if device.type != "cpu" or B != 1:
+        return 1
+    t = torch.get_num_threads()
+    while H % t:
+        t -= 1
+    return t
+
+
 def sample_along_line(feat: torch.Tensor, center: torch.Tensor, direction: torch.Tensor,
                       delta: torch.Tensor, n: int = NUM_SAMPLES):
     """Bilinear samples of feat along each pixel's line.
 
     feat [B, C, Hs, Ws] (source features); center [B, 2, H, W] pixel coords in feat's frame
     (pixel-centre convention); direction [B, 2, H, W] unit; delta [B, H, W] partition width.
-    Returns samples [B, C, n, H, W] and in-image mask [B, n, H, W] (float).
+    Returns samples [N, C, P, n] and the in-image mask [B, H, W, n] (float): the pixels (B, H, W)
+    in their order cut into N pieces of P (see `_row_chunks`), one pixel's n samples of a
+    channel contiguous, which is how grid_sample writes them (no copy to another layout).
     """
     B, C, Hs, Ws = feat.shape
     _, _, H, W = center.shape
     steps = (torch.arange(n, device=feat.device, dtype=feat.dtype) - (n - 1) / 2) * 0.5  # [n]
-    # normalised grid coordinates g = a + b * step, per pixel a and b (few passes over n*H*W)
-    scale = torch.tensor([2.0 / Ws, 2.0 / Hs], device=feat.device, dtype=feat.dtype).view(1, 2, 1, 1)
-    a = center * scale - 1.0                                  # [B, 2, H, W]
-    b = direction * scale * delta.unsqueeze(1)                # [B, 2, H, W]
-    grid = torch.empty(B, n, H, W, 2, device=feat.device, dtype=feat.dtype)
-    torch.addcmul(a[:, 0].unsqueeze(1), b[:, 0].unsqueeze(1), steps.view(1, n, 1, 1), out=grid[..., 0])
-    torch.addcmul(a[:, 1].unsqueeze(1), b[:, 1].unsqueeze(1), steps.view(1, n, 1, 1), out=grid[..., 1])
-    inb = (grid.abs().amax(-1) < 1).to(feat.dtype)            # [B, n, H, W]
+    # normalised grid coordinates g = a + b * step, per pixel a and b
+    scale = torch.tensor([2.0 / Ws, 2.0 / Hs], device=feat.device, dtype=feat.dtype)
+    a = (center.permute(0, 2, 3, 1) * scale - 1.0).contiguous()                 # [B, H, W, 2]
+    b = (direction.permute(0, 2, 3, 1) * (scale * delta.unsqueeze(-1))).contiguous()
+    grid = torch.addcmul(a.unsqueeze(3), b.unsqueeze(3), steps.view(n, 1))      # [B, H, W, n, 2]
+    # in the image (|a + b step| < 1 in x and y) for steps in an interval (lo, hi) per pixel:
+    # two comparisons per sample instead of a pass over the grid
+    with torch.no_grad():
+        bs = torch.where(b.abs() < 1e-12, torch.full_like(b, 1e-12), b)
+        t1, t2 = (-1.0 - a) / bs, (1.0 - a) / bs
+        lo = torch.minimum(t1, t2).amax(-1, keepdim=True)                       # [B, H, W, 1]
+        hi = torch.maximum(t1, t2).amin(-1, keepdim=True)
+        inb = ((steps > lo) & (steps < hi)).to(feat.dtype)                      # [B, H, W, n]
     # far-off positions (lines leaving the image) are clamped: grid_sample needs finite input
-    grid.clamp_(-2.0, 2.0)
-    s = F.grid_sample(feat, grid.view(B, n * H, W, 2), mode="bilinear", padding_mode="zeros",
-                      align_corners=False)
-    return s.view(B, C, n, H, W), inb
+    grid = grid.clamp_(-2.0, 2.0)
+    t = _row_chunks(B, H, feat.device)
+    if t > 1:
+        feat = feat.expand(t, C, Hs, Ws)
+    s = F.grid_sample(feat, grid.view(B * t, H // t, W * n, 2), mode="bilinear",
+                      padding_mode="zeros", align_corners=False)   # [B*t, C, H/t, W*n]
+    return s.view(B * t, C, (H // t) * W, n), inb
 
 
-def group_correlation(ref: torch.Tensor, samples: torch.Tensor, groups: int) -> torch.Tensor:
-    """ref [B, C, H, W], samples [B, C, n, H, W] -> [B, G*n, H, W] (sum over each channel group;
-    with unit-length features the groups add up to the cosine similarity)."""
-    B, C, n, H, W = samples.shape
-    r = ref.view(B, groups, C // groups, 1, H, W)
-    s = samples.view(B, groups, C // groups, n, H, W)
-    return (r * s).sum(2).reshape(B, groups * n, H, W)
+def group_correlation(ref: torch.Tensor, samples: torch.Tensor, groups: int) -> list[torch.Tensor]:
+    """ref [B, C, H, W], samples [N, C, P, n] (from `sample_along_line`) -> per channel group
+    [N, P, n]: the dot product of the samples with the reference feature over the group's
+    channels (with unit-length features the groups add up to the cosine similarity)."""
+    N, C, P, n = samples.shape
+    cg = C // groups
+    # unbind, not indexing: its backward stacks the channel gradients once, where indexing
+    # would build a full-size zero gradient per channel (measured 2x slower training steps)
+    s, r = samples.unbind(1), ref.unbind(1)
+    out = []
+    for g in range(groups):
+        acc = None
+        for c in range(g * cg, (g + 1) * cg):
+            rc = r[c].reshape(N, P, 1)
+            acc = rc * s[c] if acc is None else torch.addcmul(acc, rc, s[c])
+        out.append(acc)
+    return out
 
 
 def _conv(cin, cout, stride=1, k=3):
@@ -60,8 +91,9 @@ def _conv(cin, cout, stride=1, k=3):
 class LineLevel(nn.Module):
     """What one U-Net level takes from the epipolar line, projected to out_ch channels:
     the deformable response (linear in the 25 samples), the group correlation with the reference
-    feature, and the in-image mask of the samples. Summed projections instead of a concatenation
-    (the same linear map, without copying full-resolution tensors)."""
+    feature, and the in-image mask of the samples. Summed projections instead of a concatenation:
+    the same linear map as 1x1 convolutions over the concatenated inputs (and the same
+    parameters), as matrix products over the samples in the layout grid_sample wrote them."""
 
     def __init__(self, feat_ch: int, groups: int, out_ch: int):
         super().__init__()
@@ -71,11 +103,27 @@ class LineLevel(nn.Module):
         self.mask = nn.Conv2d(NUM_SAMPLES, out_ch, 1, bias=False)
 
     def forward(self, ref, src, center, direction, delta):
-        """-> (projection [B, out_ch, H, W], correlation [B, G*n, H, W])."""
+        """-> (projection [B, out_ch, H, W] channels last, correlation profile [B, H, W, n]:
+        the cosine similarity of each sample to the reference feature)."""
         s, inb = sample_along_line(src, center, direction, delta)
-        B, C, n, H, W = s.shape
-        corr = group_correlation(ref, s, self.groups)
-        return self.deform(s.view(B, C * n, H, W)) + self.corr(corr) + self.mask(inb), corr
+        N, C, P, n = s.shape
+        B, H, W, _ = inb.shape
+        G = self.groups
+        corr = group_correlation(ref, s, G)
+        o = self.deform.out_channels
+        w_def = self.deform.weight.view(o, C, n)
+        w_cor = self.corr.weight.view(o, G, n)
+        # one matrix product per channel (per group) over that channel's n samples
+        y = torch.addmm(self.deform.bias, inb.reshape(B * H * W, n), self.mask.weight.view(o, n).t())
+        y = y.view(N, P, o)
+        # accumulated in place (y itself is not needed by autograd: the sum's gradient is 1)
+        for c, sc in enumerate(s.unbind(1)):
+            y.baddbmm_(sc, w_def[:, c].t().expand(N, n, o))
+        profile = None
+        for g in range(G):
+            y.baddbmm_(corr[g], w_cor[:, g].t().expand(N, n, o))
+            profile = corr[g] if profile is None else profile + corr[g]
+        return y.view(B, H, W, o).permute(0, 3, 1, 2), profile.view(B, H, W, n)
 
 
 def partition_pooling(k: int, n: int = NUM_SAMPLES) -> torch.Tensor:
@@ -131,8 +179,9 @@ class ERNet(nn.Module):
     def pyramid(feat: torch.Tensor) -> list[torch.Tensor]:
         """Unit-length features at U-Net scales 1, 1/2, 1/4: computed once per view, and they make
         the correlation a cosine similarity, a matching cue that works before training has
-        shaped the features."""
-        f0 = F.normalize(feat, dim=1)
+        shaped the features. Channels last, as the whole ER-Net runs (mkldnn's convolutions
+        on 2 CPU threads are 2-7x faster in that layout)."""
+        f0 = F.normalize(feat.contiguous(memory_format=torch.channels_last), dim=1)
         f1 = F.normalize(F.avg_pool2d(f0, 2, ceil_mode=True), dim=1)
         f2 = F.normalize(F.avg_pool2d(f1, 2, ceil_mode=True), dim=1)
         return [f0, f1, f2]
@@ -141,7 +190,7 @@ class ERNet(nn.Module):
     def _down_line(center, direction, delta):
         c = F.avg_pool2d(center, 2, ceil_mode=True) * 0.5
         d = F.avg_pool2d(direction, 2, ceil_mode=True)
-        d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-6)
+        d = d / torch.hypot(d[:, 0:1], d[:, 1:2]).clamp_min(1e-6)
         dl = F.avg_pool2d(delta.unsqueeze(1), 2, ceil_mode=True)[:, 0]
         return c, d, dl
 
@@ -152,7 +201,7 @@ class ERNet(nn.Module):
         r0, r1, r2 = ref_pyr
         s0, s1, s2 = src_pyr
         ctx = self.context(ref_pyr) if ctx is None else ctx
-        l0, corr0 = self.line0(r0, s0, center, direction, delta)
+        l0, profile0 = self.line0(r0, s0, center, direction, delta)
         x0 = self.enc0(self.act(l0 + ctx))
         c1, d1, dl1 = self._down_line(center, direction, delta)
         x1 = self.enc1(self.act(self.line1(r1, s1, c1, d1, dl1)[0] + self.down1(x0)))
@@ -160,7 +209,6 @@ class ERNet(nn.Module):
         x2 = self.enc2(self.act(self.line2(r2, s2, c2, d2, dl2)[0] + self.down2(x1)))
         y1 = self.dec1(torch.cat([F.interpolate(x2, size=x1.shape[-2:], mode="nearest"), x1], 1))
         y0 = self.dec0(self.act(F.interpolate(self.up0(y1), size=x0.shape[-2:], mode="nearest") + x0))
-        B, _, H, W = corr0.shape
-        profile = corr0.view(B, self.groups, NUM_SAMPLES, H, W).sum(1)  # cosine similarity per sample
-        prior = torch.einsum("kn,bnhw->bkhw", self.pool, profile)
+        # the correlation profile [B, H, W, n] pooled per partition -> [B, K, H, W] channels last
+        prior = torch.matmul(profile0, self.pool.t()).permute(0, 3, 1, 2)
         return self.head(y0) + self.prior_gain * prior

@@ -37,7 +37,9 @@ class FeaturePyramid(nn.Module):
         # per-image normalisation makes features independent of exposure
         mean = image.mean(dim=(1, 2, 3), keepdim=True)
         std = image.std(dim=(1, 2, 3), keepdim=True).clamp_min(1e-3)
-        x = (image - mean) / std
+        # channels last: mkldnn's convolutions are faster in that layout on CPU (0.12 -> 0.08 s
+        # at 640x480), and the ER-Nets read the features in it
+        x = ((image - mean) / std).contiguous(memory_format=torch.channels_last)
         c0 = self.conv0(x)
         c1 = self.conv1(c0)
         c2 = self.conv2(c1)
