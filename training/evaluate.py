@@ -206,7 +206,7 @@ def evaluate_sample(weights=None, model=None) -> dict:
 
 def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from dels_blender.core.config import DelsConfig, FusionOptions
+    from dels_blender.core.config import ITERATION_PRESETS, DelsConfig, FusionOptions, SearchOptions
     from dels_blender.core.weights_io import load_weights
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--val", type=int, default=0, help="number of synthetic validation scenes")
@@ -218,12 +218,17 @@ def main(argv=None):
     ap.add_argument("--num-sources", type=int, default=4)
     ap.add_argument("--max-size", type=int, default=640)
     ap.add_argument("--beta", type=float, default=FusionOptions.beta)
+    ap.add_argument("--iterations", default="paper",
+                    help="search iterations I0,I1,I2 (full, half, quarter) or a preset name: "
+                         + ", ".join(ITERATION_PRESETS))
     ap.add_argument("--depth-hint", type=float)
     ap.add_argument("--previews", help="folder for image | depth | ground truth | confidence strips")
     ap.add_argument("--json", help="write the metrics here")
     ap.add_argument("--sample", action="store_true",
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
     args = ap.parse_args(argv)
+    iters = ITERATION_PRESETS.get(args.iterations) or tuple(int(x) for x in args.iterations.split(","))
+    search = SearchOptions(iterations=iters)
     model = load_weights(args.weights, "cpu")
     report = {}
     if args.val:
@@ -231,7 +236,7 @@ def main(argv=None):
         rows = []
         for scene, gts in validation_scenes(args.val, w, h):
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
-                             refs=list(gts), fusion=FusionOptions(beta=args.beta, fuse_all=False))
+                             refs=list(gts), search=search, fusion=FusionOptions(beta=args.beta, fuse_all=False))
             rows.append(evaluate_scene(scene, gts, cfg, model=model))
         report["validation"] = summarize(rows)
         report["validation"]["scenes"] = len(rows)
@@ -240,7 +245,7 @@ def main(argv=None):
         refs = args.refs.split(",") if args.refs else (list(scene.pairs) if scene.pairs else scene.names())
         refs = [r for r in refs if r in gts] if gts else refs
         cfg = DelsConfig(num_sources=args.num_sources, max_size=args.max_size, device=args.device, refs=refs,
-                         depth_hint=args.depth_hint, fusion=FusionOptions(beta=args.beta, fuse_all=False))
+                         depth_hint=args.depth_hint, search=search, fusion=FusionOptions(beta=args.beta, fuse_all=False))
         if args.previews:
             os.makedirs(args.previews, exist_ok=True)
         if gts:

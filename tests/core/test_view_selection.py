@@ -11,22 +11,14 @@ from dels_blender.core.io.colmap import read_colmap
 from dels_blender.core.io.mvsnet import read_pairs_list
 from dels_blender.core.scene import Scene, View
 from dels_blender.core.view_selection import select_sources, triangulation_score
+from .analytic import look_at
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 
 
 def _look_at(centre, target, name, up=(0, -1, 0)):
     """View at `centre` looking at `target` (OpenCV axes)."""
-    c = np.asarray(centre, float)
-    z = np.asarray(target, float) - c
-    z /= np.linalg.norm(z)
-    x = np.cross(np.asarray(up, float), z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ c
+    T = look_at(centre, target, up)
     return View(name=name, K=K.copy(), cam_from_world=T, width=640, height=480)
 
 
