@@ -73,17 +73,7 @@ run_tests() {
         sh -c "rm -rf /tmp/dels_user; cd /root/checkout && blender -b --factory-startup \
                --python-exit-code 1 --python tests/blender/run_in_blender.py -- ${DELS_TEST_ARGS:-}"
     if [ -z "${DELS_NO_UI:-}" ] && [ -z "${DELS_TEST_ARGS:-}" ] && [ -x "$TREE/usr/bin/xvfb-run" ]; then
-        # Blender 4.3 under Xvfb/software GL was seen to segfault once in this session (1 run of 3,
-        # right after a finished reconstruction); a crash by signal is retried once and reported,
-        # a failed check (exit 1) is not retried.
-        local rc=0
-        ui_session || rc=$?
-        if [ "$rc" -ge 128 ]; then
-            echo "[blender_tree] UI session crashed (exit $rc): retrying once"
-            rc=0
-            ui_session || rc=$?
-        fi
-        return "$rc"
+        ui_session
     fi
 }
 

@@ -107,6 +107,23 @@ def summarize(rows: list[dict]) -> dict:
     return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
 
 
+def gt_at(gt: np.ndarray, shape) -> np.ndarray:
+    """Ground-truth depth at the processed resolution (nearest: no mixed depths at edges)."""
+    if gt.shape == tuple(shape):
+        return gt
+    import cv2
+    return cv2.resize(gt, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+
+
+def preview_strip(vr, gt: np.ndarray) -> np.ndarray:
+    """photo | estimate | ground truth | confidence of one ViewResult, depth colours on the
+    ground truth's 2-98 % range."""
+    from dels_blender.core.depth_colors import colorize_confidence, colorize_depth
+    near, far = np.percentile(gt[gt > 0], [2, 98]) if (gt > 0).any() else (None, None)
+    return np.concatenate([vr.image, colorize_depth(vr.depth, near, far), colorize_depth(gt, near, far),
+                           colorize_confidence(vr.confidence)], 1)
+
+
 def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None) -> dict:
     """Run the pipeline on the scene's references (cfg.refs) and score against gts {name: depth}."""
     from dels_blender.core.pipeline import reconstruct
@@ -116,23 +133,14 @@ def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None) -> dict:
     per_view, per_src = [], []
     est_pts, gt_pts = [], []
     for vr in res.views:
-        gt = gts[vr.name]
-        if gt.shape != vr.depth.shape:
-            import cv2
-            gt_r = cv2.resize(gt, (vr.depth.shape[1], vr.depth.shape[0]), interpolation=cv2.INTER_NEAREST)
-        else:
-            gt_r = gt
+        gt_r = gt_at(gts[vr.name], vr.depth.shape)
         per_view.append(depth_metrics(vr.depth, gt_r))
         per_src += per_source_metrics(vr, gt_r)
         est_pts.append(backproject_world(vr.depth, vr.K, vr.cam_from_world, (vr.depth > 0) & (gt_r > 0)))
         gt_pts.append(backproject_world(gt_r, vr.K, vr.cam_from_world, gt_r > 0))
         if previews:
-            from dels_blender.core.depth_colors import colorize_confidence, colorize_depth
             from dels_blender.core.outputs import write_png
-            near, far = np.percentile(gt_r[gt_r > 0], [2, 98]) if (gt_r > 0).any() else (None, None)
-            write_png(os.path.join(previews, f"{vr.stem}_depth.png"),
-                      np.concatenate([vr.image, colorize_depth(vr.depth, near, far), colorize_depth(gt_r, near, far),
-                                      colorize_confidence(vr.confidence)], 1))
+            write_png(os.path.join(previews, f"{vr.stem}_depth.png"), preview_strip(vr, gt_r))
     out = summarize(per_view)
     med = float(np.median(np.concatenate([g[g > 0] for g in gts.values()])))
     E, G = np.concatenate(est_pts), np.concatenate(gt_pts)

@@ -19,13 +19,11 @@ ROWS_SUN3D = 4
 MIDDLEBURY = (("middlebury_temple_ring", "templeSR0001.png"), ("middlebury_dino_ring", "dinoSR0009.png"))
 
 
-def _row(tiles: list[np.ndarray], height: int = 240) -> np.ndarray:
+def _row(strip: np.ndarray, height: int = 240) -> np.ndarray:
+    """A strip of images side by side, scaled to `height`."""
     import cv2
-    out = []
-    for t in tiles:
-        w = int(round(t.shape[1] * height / t.shape[0]))
-        out.append(cv2.resize(t, (w, height), interpolation=cv2.INTER_AREA))
-    return np.concatenate(out, 1)
+    w = int(round(strip.shape[1] * height / strip.shape[0]))
+    return cv2.resize(strip, (w, height), interpolation=cv2.INTER_AREA)
 
 
 def _sheet(rows: list[np.ndarray]) -> np.ndarray:
@@ -43,22 +41,14 @@ def _write_jpg(path: str, rgb: np.ndarray) -> None:
 
 
 def sun3d_sheet(root: str, model) -> np.ndarray:
-    import cv2
     from dels_blender.core.config import DelsConfig, FusionOptions
-    from dels_blender.core.depth_colors import colorize_confidence, colorize_depth
     from dels_blender.core.pipeline import reconstruct
-    from .evaluate import load_folder
+    from .evaluate import gt_at, load_folder, preview_strip
     scene, gts = load_folder(root)
     refs = list(scene.pairs)[::5][:ROWS_SUN3D]
     cfg = DelsConfig(num_sources=4, max_size=640, device="cpu", refs=refs, fusion=FusionOptions(fuse_all=False))
     res = reconstruct(scene, cfg, model=model)
-    rows = []
-    for vr in res.views:
-        gt = cv2.resize(gts[vr.name], (vr.depth.shape[1], vr.depth.shape[0]), interpolation=cv2.INTER_NEAREST)
-        near, far = np.percentile(gt[gt > 0], [2, 98])
-        rows.append(_row([vr.image, colorize_depth(vr.depth, near, far), colorize_depth(gt, near, far),
-                          colorize_confidence(vr.confidence)]))
-    return _sheet(rows)
+    return _sheet([_row(preview_strip(vr, gt_at(gts[vr.name], vr.depth.shape))) for vr in res.views])
 
 
 def middlebury_sheet(data: str, model) -> np.ndarray:
@@ -74,7 +64,8 @@ def middlebury_sheet(data: str, model) -> np.ndarray:
         vr = reconstruct(scene, cfg, model=model).views[0]
         d = vr.depth[vr.depth > 0]
         near, far = np.percentile(d, [2, 98]) if d.size else (None, None)
-        rows.append(_row([vr.image, colorize_depth(vr.depth, near, far), colorize_confidence(vr.confidence)]))
+        rows.append(_row(np.concatenate([vr.image, colorize_depth(vr.depth, near, far),
+                                         colorize_confidence(vr.confidence)], 1)))
     return _sheet(rows)
 
 
