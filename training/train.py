@@ -143,19 +143,52 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
     return loss, out
 
 
-def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_path: str = STATE):
+def er_parameter_names(net: DelsNet) -> list[str]:
+    """The parameters opt_er optimises, in its order (everything but the C-Net)."""
+    return [n for n, _ in net.named_parameters() if not n.startswith("cnet.")]
+
+
+def grow_detail(net: DelsNet, width: int) -> DelsNet:
+    """The same network with a level-0 detail branch of `width` added to the FPN (architecture
+    v3). The branch's last convolution is zero, so the grown network computes what `net` did."""
+    from dataclasses import replace
+    from dels_blender.core.models import ARCH_VERSION
+    grown = DelsNet(replace(net.cfg, fpn_detail_width=width, version=ARCH_VERSION)).to(next(net.parameters()).device)
+    missing, unexpected = grown.load_state_dict(net.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("fpn.detail.") for k in missing):
+        raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
+    return grown
+
+
+def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) -> dict:
+    """An Adam state_dict saved for parameters `old_names` re-keyed for `new_names` (by name):
+    the kept parameters keep their moments, new ones start fresh."""
+    index = {n: i for i, n in enumerate(new_names)}
+    state = {index[old_names[i]]: st for i, st in saved["state"].items() if old_names[i] in index}
+    groups = [dict(saved["param_groups"][0], params=list(range(len(new_names))))]
+    return {"state": state, "param_groups": groups}
+
+
+def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_path: str = STATE,
+                 grow_detail_width: int = 0):
     if not fresh and os.path.isfile(weights):
         net = load_weights(weights, device)
     else:
         torch.manual_seed(0)
         net = DelsNet(ModelConfig()).to(device)
+    old_names = er_parameter_names(net)
+    if grow_detail_width and net.cfg.fpn_detail_width == 0:
+        net = grow_detail(net, grow_detail_width)
+        print(f"grew a level-0 detail branch of width {grow_detail_width} (architecture v{net.cfg.version})")
     opt_er = torch.optim.Adam([p for n, p in net.named_parameters() if not n.startswith("cnet.")], lr=lr)
     opt_c = torch.optim.Adam(net.cnet.parameters(), lr=lr)
     state = {"step": 0, "cnet_step": 0, "seconds": 0.0, "samples": 0, "next_seed": 0}
     if not fresh and os.path.isfile(state_path):
         st = torch.load(state_path, map_location=device, weights_only=True)
+        new_names = er_parameter_names(net)
+        saved_er = st["opt_er"] if new_names == old_names else remap_adam_state(st["opt_er"], old_names, new_names)
         try:
-            opt_er.load_state_dict(st["opt_er"])
+            opt_er.load_state_dict(saved_er)
             opt_c.load_state_dict(st["opt_c"])
         except (ValueError, KeyError) as e:  # the parameter set changed (architecture version)
             print(f"optimiser state not reused ({e}); Adam restarts, step counter kept")
@@ -192,12 +225,15 @@ def main(argv=None):
     ap.add_argument("--weights", default=BUNDLED, help="weights file to resume from and save to")
     ap.add_argument("--state", default=STATE, help="optimiser state file beside the weights")
     ap.add_argument("--log", default=LOG)
+    ap.add_argument("--grow-detail", type=int, default=0, metavar="WIDTH",
+                    help="add the level-0 detail branch (architecture v3) to weights that lack it")
     args = ap.parse_args(argv)
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
     if args.threads:
         torch.set_num_threads(args.threads)
-    net, opt_er, opt_c, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state)
+    net, opt_er, opt_c, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state,
+                                             args.grow_detail)
     net.train()
     opts = SearchOptions()
     rng = np.random.default_rng(state["step"] * 7919 + 17)

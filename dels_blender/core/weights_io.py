@@ -8,7 +8,7 @@ from typing import Optional
 import torch
 
 from .errors import DelsError
-from .models import ARCH_VERSION, DelsNet, ModelConfig
+from .models import ARCH_VERSION, READABLE_VERSIONS, DelsNet, ModelConfig
 
 FORMAT = "dels-mvs-weights"
 BUNDLED = os.path.join(os.path.dirname(__file__), "weights", "dels_mvs.safetensors")
@@ -48,8 +48,9 @@ def load_weights(path: Optional[str] = None, device: str | torch.device = "cpu")
         cfg = ModelConfig.from_dict(json.loads(meta["config"]))
     except Exception:
         raise DelsError(f"weights file {path} has no readable architecture config")
-    if cfg.version != ARCH_VERSION:
-        raise DelsError(f"weights file {path} is architecture version {cfg.version}, this code needs {ARCH_VERSION}")
+    if cfg.version not in READABLE_VERSIONS:
+        raise DelsError(f"weights file {path} is architecture version {cfg.version}, this code reads "
+                        f"{', '.join(map(str, READABLE_VERSIONS))}")
     model = DelsNet(cfg)
     try:
         state = load_file(path, device="cpu")

@@ -30,3 +30,57 @@ def test_stage_schedule_is_progressive():
     assert train.stage_levels(0) == (2,)
     assert train.stage_levels(train.STAGES[1][0]) == (2, 1)
     assert train.stage_levels(10 ** 6) == (2, 1, 0)
+
+
+def test_grown_detail_branch_computes_the_same_and_learns():
+    from dels_blender.core.models import DelsNet, ModelConfig
+    torch.manual_seed(0)
+    old = DelsNet(ModelConfig(fpn_detail_width=0, version=2)).eval()
+    grown = train.grow_detail(old, 16).eval()
+    assert grown.cfg.fpn_detail_width == 16 and grown.cfg.version == 3 and grown.fpn.detail is not None
+    img = torch.rand(2, 3, 48, 64)
+    with torch.no_grad():
+        for a, b in zip(old.fpn(img), grown.fpn(img)):
+            assert torch.equal(a, b)
+    # the zero last layer still gets a gradient, so the branch starts learning at once
+    grown.train()
+    grown.fpn(img)[0].square().sum().backward()
+    assert grown.fpn.detail[-1].weight.grad.abs().sum() > 0
+
+
+def test_adam_state_follows_parameters_by_name():
+    from dels_blender.core.models import DelsNet, ModelConfig
+    torch.manual_seed(0)
+    old = DelsNet(ModelConfig(fpn_detail_width=0, version=2))
+    opt = torch.optim.Adam([p for n, p in old.named_parameters() if not n.startswith("cnet.")], lr=1e-3)
+    old.fpn(torch.rand(2, 3, 32, 32))[0].sum().backward()
+    opt.step()
+    old_names = train.er_parameter_names(old)
+    grown = train.grow_detail(old, 8)
+    new_names = train.er_parameter_names(grown)
+    assert len(new_names) > len(old_names)
+    remapped = train.remap_adam_state(opt.state_dict(), old_names, new_names)
+    opt2 = torch.optim.Adam([p for n, p in grown.named_parameters() if not n.startswith("cnet.")], lr=1e-3)
+    opt2.load_state_dict(remapped)
+    saved = opt.state_dict()["state"]
+    for i, name in enumerate(old_names):
+        j = new_names.index(name)
+        if i in saved:
+            assert torch.equal(opt2.state_dict()["state"][j]["exp_avg"], saved[i]["exp_avg"]), name
+    assert not any(new_names[j].startswith("fpn.detail.") for j in remapped["state"])
+
+
+def test_resume_grows_a_version_2_file(tmp_path):
+    from dels_blender.core.models import DelsNet, ModelConfig
+    from dels_blender.core.weights_io import save_weights
+    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
+    torch.manual_seed(0)
+    save_weights(DelsNet(ModelConfig(fpn_detail_width=0, version=2)), w)
+    assert load_weights(w).fpn.detail is None          # version-2 files still load
+    common = ["--batch", "1", "--width", "64", "--height", "48", "--views", "3", "--pool", "2",
+              "--weights", w, "--state", st, "--log", log, "--save-every", "1000"]
+    train.main(["--steps", "1", "--grow-detail", "16"] + common)
+    net = load_weights(w)
+    assert net.cfg.version == 3 and net.cfg.fpn_detail_width == 16
+    train.main(["--steps", "1", "--grow-detail", "16"] + common)   # already grown: resumes as is
+    assert load_weights(w).cfg.fpn_detail_width == 16

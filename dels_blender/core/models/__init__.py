@@ -10,7 +10,8 @@ from .cnet import CNet
 from .ernet import ERNet, sample_along_line
 from .fpn import FeaturePyramid
 
-ARCH_VERSION = 2  # 2: correlation-profile skip to the partition logits
+ARCH_VERSION = 3  # 2: correlation-profile skip to the partition logits; 3: level-0 detail branch in the FPN
+READABLE_VERSIONS = (2, 3)  # a version-2 file is a version-3 network without the detail branch
 
 
 @dataclass
@@ -22,6 +23,7 @@ class ModelConfig:
     ernet_widths: tuple[tuple[int, int, int], ...] = ((16, 16, 24), (16, 24, 32), (24, 32, 48))
     ernet_groups: tuple[int, int, int] = (4, 8, 8)
     cnet_width: int = 16
+    fpn_detail_width: int = 16                                  # 0: no level-0 detail branch (v2)
     version: int = ARCH_VERSION
 
     def to_dict(self) -> dict:
@@ -36,7 +38,7 @@ class ModelConfig:
         return ModelConfig(k=int(d["k"]), feature_widths=tuple(d["feature_widths"]),
                            ernet_widths=tuple(tuple(w) for w in d["ernet_widths"]),
                            ernet_groups=tuple(d["ernet_groups"]), cnet_width=int(d["cnet_width"]),
-                           version=int(d["version"]))
+                           fpn_detail_width=int(d.get("fpn_detail_width", 0)), version=int(d["version"]))
 
 
 class DelsNet(nn.Module):
@@ -46,10 +48,10 @@ class DelsNet(nn.Module):
         super().__init__()
         self.cfg = cfg or ModelConfig()
         c = self.cfg
-        self.fpn = FeaturePyramid(c.feature_widths)
+        self.fpn = FeaturePyramid(c.feature_widths, c.fpn_detail_width)
         self.ernets = nn.ModuleList([
             ERNet(c.feature_widths[j], c.k, c.ernet_widths[j], c.ernet_groups[j]) for j in range(3)])
         self.cnet = CNet(c.cnet_width)
 
 
-__all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "sample_along_line", "ARCH_VERSION"]
+__all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]

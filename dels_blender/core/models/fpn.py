@@ -15,12 +15,23 @@ class FeaturePyramid(nn.Module):
     """image [B, 3, H, W] in [0, 1] -> [f0 [B, C0, H, W], f1 [B, C1, H/2, W/2], f2 [B, C2, H/4, W/4]].
 
     H and W must be divisible by 4.
+
+    detail_width > 0 adds a full-resolution branch (three 3x3 convolutions of that width on the
+    level-0 stem) whose output is added to f0: the plain FPN gives f0 only two 8-channel layers of
+    its own, and level 0's sub-pixel decisions were the search's weakest (architecture v3). Its
+    last convolution starts at zero, so a grown network computes what it computed before.
     """
 
-    def __init__(self, widths: tuple[int, int, int] = (8, 16, 32)):
+    def __init__(self, widths: tuple[int, int, int] = (8, 16, 32), detail_width: int = 0):
         super().__init__()
         c0, c1, c2 = widths
         self.widths = widths
+        self.detail = None
+        if detail_width:
+            last = nn.Conv2d(detail_width, c0, 3, padding=1, bias=False)
+            nn.init.zeros_(last.weight)
+            self.detail = nn.Sequential(conv_bn_relu(c0 + 3, detail_width), conv_bn_relu(detail_width, detail_width),
+                                        conv_bn_relu(detail_width, detail_width), last)
         self.conv0 = nn.Sequential(conv_bn_relu(3, c0), conv_bn_relu(c0, c0))
         self.conv1 = nn.Sequential(conv_bn_relu(c0, c1, stride=2), conv_bn_relu(c1, c1), conv_bn_relu(c1, c1))
         self.conv2 = nn.Sequential(conv_bn_relu(c1, c2, stride=2), conv_bn_relu(c2, c2), conv_bn_relu(c2, c2))
@@ -46,4 +57,7 @@ class FeaturePyramid(nn.Module):
         i2 = c2
         i1 = F.interpolate(i2, scale_factor=2.0, mode="nearest") + self.inner1(c1)
         i0 = F.interpolate(i1, scale_factor=2.0, mode="nearest") + self.inner0(c0)
-        return [self.out0(i0), self.out1(i1), self.out2(i2)]
+        f0 = self.out0(i0)
+        if self.detail is not None:
+            f0 = f0 + self.detail(torch.cat([x, c0], 1))
+        return [f0, self.out1(i1), self.out2(i2)]
