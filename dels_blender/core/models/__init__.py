@@ -23,7 +23,7 @@ class ModelConfig:
     ernet_widths: tuple[tuple[int, int, int], ...] = ((16, 16, 24), (16, 24, 32), (24, 32, 48))
     ernet_groups: tuple[int, int, int] = (4, 8, 8)
     cnet_width: int = 16
-    fpn_detail_width: int = 16                                  # 0: no level-0 detail branch (v2)
+    fpn_detail_width: int = 0    # level-0 detail branch width; 0 = none (the shipped model, same as v2)
     version: int = ARCH_VERSION
 
     def to_dict(self) -> dict:

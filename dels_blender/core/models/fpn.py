@@ -17,9 +17,11 @@ class FeaturePyramid(nn.Module):
     H and W must be divisible by 4.
 
     detail_width > 0 adds a full-resolution branch (three 3x3 convolutions of that width on the
-    level-0 stem) whose output is added to f0: the plain FPN gives f0 only two 8-channel layers of
-    its own, and level 0's sub-pixel decisions were the search's weakest (architecture v3). Its
-    last convolution starts at zero, so a grown network computes what it computed before.
+    image and the level-0 stem) whose output is added to f0: the plain FPN gives f0 only two
+    8-channel layers of its own, and level 0's sub-pixel decisions are the search's weakest.
+    Its last convolution starts at zero, so a grown network computes what it computed before.
+    Tried in session 3 (width 16, 2750 steps): no gain at 640x480, so the shipped model has none
+    (MODEL.md, "Session 3").
     """
 
     def __init__(self, widths: tuple[int, int, int] = (8, 16, 32), detail_width: int = 0):

@@ -1,0 +1,131 @@
+"""Where the search loses pixels: the network's decisions level by level against a perfect classifier.
+
+    python -m training.diagnose --val 4 --size 640x480 --sources 2
+
+Per source of each validation scene (before fusion), the share of pixels within 2 % relative depth
+error when the network decides at every level, when an oracle (the true partition) decides at one
+level or at the fine levels 1 and 0, and when the oracle decides everywhere (what the search, its
+iteration budget and the initial depth allow at all). Also per level and iteration: the network's
+accuracy on the pixels whose true partition is an inner one, exactly and within one partition.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+# which levels the oracle decides in each run
+RUNS = {"network": (), "oracle@2": (2,), "oracle@1": (1,), "oracle@0": (0,), "oracle@1+0": (1, 0),
+        "oracle": (2, 1, 0)}
+
+
+def level_truths(depth: np.ndarray):
+    """Ground-truth depth at levels 0, 1, 2 as [1, H, W] float64 tensors (nearest)."""
+    import torch
+    import torch.nn.functional as F
+    g = torch.tensor(depth, dtype=torch.float64)[None]
+    H, W = depth.shape
+    return [g] + [F.interpolate(g[:, None], size=(H >> j, W >> j), mode="nearest")[:, 0] for j in (1, 2)]
+
+
+def diagnose_pair(net, ref_feats, src_feats, lines, gt: np.ndarray, opts) -> dict:
+    """ca<2 % of each run in RUNS, and per (level, iteration) [active, inner, inner correct, within ±1]."""
+    import torch
+    from dels_blender.core.estimate import network_classifier
+    from dels_blender.core.search import dels_search, oracle_classifier, partition_labels
+    gts = level_truths(gt)
+    oracle = oracle_classifier(gts, opts.k)
+    network = network_classifier(net, ref_feats, src_feats)
+    V = gt > 0
+    out = {"ca2": {}, "levels": {}}
+    for name, oracle_levels in RUNS.items():
+        def classify(level, L, E, delta, ol=oracle_levels):
+            return oracle(level, L, E, delta) if level in ol else network(level, L, E, delta)
+        res = dels_search(classify, lines, opts, record=(name == "network"))
+        d = res.depth[0].double().numpy()
+        rel = np.where((d > 0) & V, np.abs(d - gt) / np.maximum(gt, 1e-12), np.inf)
+        out["ca2"][name] = float((rel[V] < 0.02).mean()) if V.any() else float("nan")
+        if name != "network":
+            continue
+        it: dict[int, int] = {}
+        for r in res.records:
+            i = it.get(r.level, 0)
+            it[r.level] = i + 1
+            L, dj = lines[r.level], gts[r.level].to(r.E_prev.dtype)
+            E_gt = L.depth_to_residual(dj.clamp_min(1e-12))
+            m = (dj > 0) & L.valid & torch.isfinite(E_gt) & r.active
+            lab = partition_labels(E_gt - r.E_prev, r.delta, opts.k)
+            pred = r.logits.argmax(1)
+            inner = m & (lab >= 1) & (lab <= opts.k - 2)
+            out["levels"][f"{r.level}.{i}"] = [float(m.sum()), float(inner.sum()), float(((pred == lab) & inner).sum()),
+                                               float((((pred - lab).abs() <= 1) & inner).sum())]
+    return out
+
+
+def diagnose(net, scenes, num_sources: int, opts) -> dict:
+    """scenes: (Scene, {reference name: depth}) as `evaluate.validation_scenes` yields them."""
+    import torch
+    from dels_blender.core.estimate import ViewFeatures, level_lines
+    from dels_blender.core.initial_depth import initial_depth
+    from dels_blender.core.view_selection import select_sources
+    ca2: dict[str, list] = {k: [] for k in RUNS}
+    levels: dict[str, np.ndarray] = {}
+
+    def image(v):
+        return torch.from_numpy(v.image).permute(2, 0, 1)[None].float() / 255.0
+
+    with torch.no_grad():
+        for scene, gts in scenes:
+            for ref_name, gt in gts.items():
+                ref = scene.view(ref_name)
+                d0 = initial_depth(ref, scene)
+                fr = ViewFeatures.compute(net, image(ref))
+                for s in select_sources(scene, ref_name, num_sources):
+                    src = scene.view(s)
+                    lines = level_lines(torch.tensor(ref.K)[None], torch.tensor(src.K)[None],
+                                        torch.tensor(ref.cam_from_world)[None], torch.tensor(src.cam_from_world)[None],
+                                        (ref.height, ref.width), torch.tensor([d0], dtype=torch.float64))
+                    r = diagnose_pair(net, fr, ViewFeatures.compute(net, image(src)), lines, gt, opts)
+                    for k, v in r["ca2"].items():
+                        ca2[k].append(v)
+                    for k, v in r["levels"].items():
+                        levels[k] = levels.get(k, np.zeros(4)) + np.array(v)
+    report = {"ca<2% per source": {k: round(float(np.mean(v)), 4) for k, v in ca2.items()}, "pairs": len(ca2["network"])}
+    report["network accuracy on inner truths (level.iteration)"] = {
+        k: {"active": int(v[0]), "inner share": round(v[1] / max(v[0], 1), 3), "exact": round(v[2] / max(v[1], 1), 3),
+            "within 1": round(v[3] / max(v[1], 1), 3)}
+        for k, v in sorted(levels.items(), key=lambda kv: (-int(kv[0].split(".")[0]), int(kv[0].split(".")[1])))}
+    return report
+
+
+def main(argv=None):
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    import torch
+    from dels_blender.core.config import SearchOptions
+    from dels_blender.core.weights_io import load_weights
+    from training.evaluate import validation_scenes
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--val", type=int, default=4, help="number of validation scenes")
+    ap.add_argument("--size", default="640x480")
+    ap.add_argument("--sources", type=int, default=2, help="sources per reference")
+    ap.add_argument("--weights")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--json", help="write the report here")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    w, h = (int(x) for x in args.size.split("x"))
+    net = load_weights(args.weights, "cpu")
+    report = diagnose(net, validation_scenes(args.val, w, h), args.sources, SearchOptions())
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()
