@@ -23,12 +23,11 @@ RUNS = {"network": (), "oracle@2": (2,), "oracle@1": (1,), "oracle@0": (0,), "or
 
 
 def level_truths(depth: np.ndarray):
-    """Ground-truth depth at levels 0, 1, 2 as [1, H, W] float64 tensors (nearest)."""
+    """Ground-truth depth at levels 0, 1, 2 as [1, H, W] float64 tensors: the same as training's
+    (`pairs.level_depths`: a coarse pixel is unknown, 0, across depth edges)."""
     import torch
-    import torch.nn.functional as F
-    g = torch.tensor(depth, dtype=torch.float64)[None]
-    H, W = depth.shape
-    return [g] + [F.interpolate(g[:, None], size=(H >> j, W >> j), mode="nearest")[:, 0] for j in (1, 2)]
+    from training.pairs import level_depths
+    return level_depths(torch.tensor(depth, dtype=torch.float64)[None])
 
 
 def diagnose_pair(net, ref_feats, src_feats, lines, gt: np.ndarray, opts) -> dict:

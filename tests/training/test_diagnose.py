@@ -10,11 +10,11 @@ from training.evaluate import validation_scenes
 def test_oracle_bounds_an_untrained_network():
     torch.manual_seed(0)
     net = DelsNet().eval()
-    rep = diagnose(net, validation_scenes(1, 96, 64), 1, SearchOptions())
+    rep = diagnose(net, validation_scenes(1, 160, 128), 1, SearchOptions())
     ca = rep["ca<2% per source"]
     assert set(ca) == set(RUNS) and rep["pairs"] == 1
     assert all(0.0 <= v <= 1.0 for v in ca.values())
-    # at 96x64 a perfect classifier gets ~0.29 (2 % is sub-pixel there), an untrained network ~0
+    # at 160x128 a perfect classifier gets ~0.3 (2 % is sub-pixel there), an untrained network ~0
     assert ca["oracle"] > 0.2 and ca["oracle"] > ca["network"] + 0.15
     assert ca["oracle@1+0"] > ca["network"] + 0.1
     lv = rep["network accuracy on inner truths (level.iteration)"]
