@@ -11,7 +11,6 @@ accuracy on the pixels whose true partition is an inner one, exactly and within 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -69,25 +68,23 @@ def diagnose(net, scenes, num_sources: int, opts) -> dict:
     import torch
     from dels_blender.core.estimate import ViewFeatures, level_lines
     from dels_blender.core.initial_depth import initial_depth
+    from dels_blender.core.pipeline import image_tensor
     from dels_blender.core.view_selection import select_sources
     ca2: dict[str, list] = {k: [] for k in RUNS}
     levels: dict[str, np.ndarray] = {}
-
-    def image(v):
-        return torch.from_numpy(v.image).permute(2, 0, 1)[None].float() / 255.0
 
     with torch.no_grad():
         for scene, gts in scenes:
             for ref_name, gt in gts.items():
                 ref = scene.view(ref_name)
                 d0 = initial_depth(ref, scene)
-                fr = ViewFeatures.compute(net, image(ref))
+                fr = ViewFeatures.compute(net, image_tensor(ref, "cpu"))
                 for s in select_sources(scene, ref_name, num_sources):
                     src = scene.view(s)
                     lines = level_lines(torch.tensor(ref.K)[None], torch.tensor(src.K)[None],
                                         torch.tensor(ref.cam_from_world)[None], torch.tensor(src.cam_from_world)[None],
                                         (ref.height, ref.width), torch.tensor([d0], dtype=torch.float64))
-                    r = diagnose_pair(net, fr, ViewFeatures.compute(net, image(src)), lines, gt, opts)
+                    r = diagnose_pair(net, fr, ViewFeatures.compute(net, image_tensor(src, "cpu")), lines, gt, opts)
                     for k, v in r["ca2"].items():
                         ca2[k].append(v)
                     for k, v in r["levels"].items():
@@ -105,7 +102,7 @@ def main(argv=None):
     import torch
     from dels_blender.core.config import SearchOptions
     from dels_blender.core.weights_io import load_weights
-    from training.evaluate import validation_scenes
+    from training.evaluate import emit_report, validation_scenes
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--val", type=int, default=4, help="number of validation scenes")
     ap.add_argument("--size", default="640x480")
@@ -119,11 +116,7 @@ def main(argv=None):
     w, h = (int(x) for x in args.size.split("x"))
     net = load_weights(args.weights, "cpu")
     report = diagnose(net, validation_scenes(args.val, w, h), args.sources, SearchOptions())
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(text)
+    emit_report(report, args.json)
 
 
 if __name__ == "__main__":

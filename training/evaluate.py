@@ -107,6 +107,15 @@ def summarize(rows: list[dict]) -> dict:
     return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
 
 
+def emit_report(report: dict, json_path=None) -> None:
+    """Print a report as JSON, and write it to json_path when given."""
+    text = json.dumps(report, indent=2)
+    print(text)
+    if json_path:
+        with open(json_path, "w") as f:
+            f.write(text)
+
+
 def gt_at(gt: np.ndarray, shape) -> np.ndarray:
     """Ground-truth depth at the processed resolution (nearest: no mixed depths at edges)."""
     if gt.shape == tuple(shape):
@@ -266,11 +275,7 @@ def main(argv=None):
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
             with open(SAMPLE_METRICS, "w") as f:
                 json.dump({"protocol": SAMPLE_PROTOCOL, "metrics": keep}, f, indent=2)
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(text)
+    emit_report(report, args.json)
 
 
 if __name__ == "__main__":

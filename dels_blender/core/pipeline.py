@@ -46,7 +46,8 @@ def _peak_rss_gb() -> Optional[float]:
     return round(peak / (1024 ** 3 if sys.platform == "darwin" else 1024 ** 2), 3)
 
 
-def _image_tensor(view: View, device) -> torch.Tensor:
+def image_tensor(view: View, device) -> torch.Tensor:
+    """The view's uint8 image as [1, 3, H, W] float in [0, 1] on `device`."""
     return torch.from_numpy(view.image).to(device).permute(2, 0, 1)[None].float() / 255.0
 
 
@@ -117,7 +118,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
                     del feats[n]
             for n in [r] + srcs:
                 if n not in feats:
-                    feats[n] = ViewFeatures.compute(net, _image_tensor(prepared[n], device))
+                    feats[n] = ViewFeatures.compute(net, image_tensor(prepared[n], device))
             Kr = torch.as_tensor(ref.K, dtype=torch.float64, device=device)[None]
             Tr = torch.as_tensor(ref.cam_from_world, dtype=torch.float64, device=device)[None]
             cand_d, cand_c, cand_dd, cand_v = [], [], [], []
