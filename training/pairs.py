@@ -58,20 +58,52 @@ def make_batch(samples: list[dict], device) -> dict:
     )
 
 
-def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None) -> dict:
+def crop_reference(view_depth: np.ndarray, K: np.ndarray, size: tuple[int, int], rng: np.random.Generator,
+                   tries: int = 8) -> tuple[int, int, np.ndarray]:
+    """A random window of `size` (h, w) in a reference of larger size: (y0, x0, K of the window).
+    Corners on multiples of 4 so the window's levels 1 and 2 are blocks of the full image's; of a few
+    random windows the one with the most ground truth (so a window of sky is rarely chosen)."""
+    H, W = view_depth.shape
+    h, w = size
+    best = None
+    for _ in range(tries):
+        y0 = 4 * int(rng.integers(0, (H - h) // 4 + 1))
+        x0 = 4 * int(rng.integers(0, (W - w) // 4 + 1))
+        share = float((view_depth[y0:y0 + h, x0:x0 + w] > 0).mean())
+        if best is None or share > best[0]:
+            best = (share, y0, x0)
+        if share > 0.5:
+            break
+    _, y0, x0 = best
+    Kc = K.copy()
+    Kc[0, 2] -= x0  # exact under the pixel-centre convention: pixel (x0 + i) becomes pixel i
+    Kc[1, 2] -= y0
+    return y0, x0, Kc
+
+
+def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
+                crop: tuple[int, int] | None = None) -> dict:
     """A random (reference, source) pair of one scene and a random constant initial depth.
 
     views: sequence with .image [H,W,3] uint8, .depth [H,W], .K, .cam_from_world.
+    crop: (h, w) of a random window of the reference; the source stays whole, so the window is
+    matched at the pixel scale of the full image (training at the evaluation resolution for the
+    cost of the window).
     """
     n = len(views)
     r = 0 if ref_index is None else ref_index
     s = int(rng.integers(1, n)) if r == 0 else int(rng.choice([i for i in range(n) if i != r]))
     vr, vs = views[r], views[s]
-    vis = visibility(vr.depth, vr.K, vr.cam_from_world, vs.depth, vs.K, vs.cam_from_world)
-    d = vr.depth[vr.depth > 0]
+    image, depth, K = vr.image, vr.depth, vr.K
+    if crop is not None and tuple(crop) != depth.shape:
+        y0, x0, K = crop_reference(depth, K, crop, rng)
+        image = image[y0:y0 + crop[0], x0:x0 + crop[1]]
+        depth = depth[y0:y0 + crop[0], x0:x0 + crop[1]]
+    vis = visibility(depth, K, vr.cam_from_world, vs.depth, vs.K, vs.cam_from_world)
+    d = depth[depth > 0]
     lo, hi = (float(d.min()), float(d.max())) if d.size else (1.0, 2.0)
     # a random constant start inside a widened depth range, as the paper trains
     d0 = float(np.exp(rng.uniform(np.log(lo * 0.7), np.log(hi * 1.4))))
-    return dict(ref_image=vr.image, src_image=vs.image, K_ref=vr.K, K_src=vs.K,
-                T_ref=vr.cam_from_world, T_src=vs.cam_from_world, depth=vr.depth.astype(np.float32),
+    return dict(ref_image=np.ascontiguousarray(image), src_image=vs.image, K_ref=K, K_src=vs.K,
+                T_ref=vr.cam_from_world, T_src=vs.cam_from_world, depth=np.ascontiguousarray(depth, np.float32),
                 visible=vis, depth0=d0)

@@ -559,18 +559,26 @@ def _mipmaps(tex: np.ndarray) -> list:
     return levels
 
 
-def _sample_level(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of img at (x, y) (integer = texel centre), mirrored outside."""
-    M = len(x)
-    cols = 512
+def _remap_points(img: np.ndarray, x: np.ndarray, y: np.ndarray, **border) -> np.ndarray:
+    """cv2.remap (bilinear) of img at M points (x, y), flat: [M] or [M, channels]. The points are laid
+    out as maps of 512 columns, cut into pieces of fewer than SHRT_MAX rows (remap's limit, which
+    large renders exceed)."""
+    x, y = np.asarray(x, np.float32).ravel(), np.asarray(y, np.float32).ravel()
+    M, cols, step = x.size, 512, 32000
     rows = -(-M // cols)
     mx = np.zeros(rows * cols, np.float32)
     my = np.zeros(rows * cols, np.float32)
-    mx[:M] = x
-    my[:M] = y
-    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REFLECT)
-    return out.reshape(-1, 3)[:M]
+    mx[:M], my[:M] = x, y
+    mx, my = mx.reshape(rows, cols), my.reshape(rows, cols)
+    pieces = [cv2.remap(img, mx[r:r + step], my[r:r + step], cv2.INTER_LINEAR, **border)
+              for r in range(0, rows, step)]
+    out = np.concatenate(pieces, 0) if pieces else np.zeros((0, cols) + img.shape[2:], img.dtype)
+    return out.reshape((rows * cols,) + img.shape[2:])[:M]
+
+
+def _sample_level(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of img at (x, y) (integer = texel centre), mirrored outside."""
+    return _remap_points(img, x, y, borderMode=cv2.BORDER_REFLECT)
 
 
 def _sample_mip(mips: list, x: np.ndarray, y: np.ndarray, lod: np.ndarray) -> np.ndarray:
@@ -934,17 +942,7 @@ class _HeightField(_Prim):
         k = (self.GRID - 1) / 2.0
         X = ((np.asarray(x) + 1) * k).astype(np.float32)
         Y = ((np.asarray(y) + 1) * k).astype(np.float32)
-        shp = X.shape
-        M = X.size
-        cols = 512
-        rows = -(-M // cols)
-        mx = np.zeros(rows * cols, np.float32)
-        my = np.zeros(rows * cols, np.float32)
-        mx[:M] = X.ravel()
-        my[:M] = Y.ravel()
-        out = cv2.remap(self.grid, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        out = out.ravel()[:M].reshape(shp)
+        out = _remap_points(self.grid, X, Y, borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(X.shape)
         return out if keep32 else out.astype(np.float64)
 
     def _h(self, x, y, grad=False):

@@ -55,15 +55,21 @@ class ScenePool:
     """A pool of synthetic scenes refreshed a few at a time: generation is cheaper than a step but
     not free, so each scene is reused for several steps (different sources and start depths)."""
 
-    def __init__(self, size: int, seed0: int, width: int, height: int, views: int):
+    def __init__(self, size: int, seed0: int, width: int, height: int, views: int,
+                 render_scales: tuple[int, ...] = (1,)):
         from . import synth
         self.synth = synth
         self.size, self.width, self.height, self.views = size, width, height, views
+        self.render_scales = tuple(render_scales)
         self.next_seed = seed0
         self.scenes = [self._make() for _ in range(size)]
 
     def _make(self):
-        s = self.synth.make_scene(self.next_seed, num_views=self.views, width=self.width, height=self.height)
+        # scene i is rendered at render_scales[i % len] times the training size, and its references
+        # are cropped back to width x height: the fine levels learn the pixel scale they are used at
+        f = self.render_scales[self.next_seed % len(self.render_scales)]
+        s = self.synth.make_scene(self.next_seed, num_views=self.views, width=self.width * f,
+                                  height=self.height * f)
         self.next_seed += 1
         return s
 
@@ -75,7 +81,7 @@ class ScenePool:
         out = []
         for _ in range(n):
             sc = self.scenes[int(rng.integers(len(self.scenes)))]
-            out.append(sample_pair(sc.views, rng))
+            out.append(sample_pair(sc.views, rng, crop=(self.height, self.width)))
         return out
 
 
@@ -107,18 +113,20 @@ def visible_at_levels(visible: torch.Tensor) -> list[torch.Tensor]:
 def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er: bool, train_c: bool):
     """One optimisation step's losses (not yet backpropagated) and metrics."""
     B, _, H, W = batch["ref"].shape
-    both = torch.cat([batch["ref"], batch["src"]], 0)
     with torch.set_grad_enabled(train_er):
-        feats = ViewFeatures.compute(net, both)
-    ref = ViewFeatures([[x[:B] for x in p] for p in feats.pyr])
-    src = ViewFeatures([[x[B:] for x in p] for p in feats.pyr])
+        if batch["src"].shape == batch["ref"].shape:  # one FPN pass for both
+            feats = ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0))
+            ref = ViewFeatures([[x[:B] for x in p] for p in feats.pyr])
+            src = ViewFeatures([[x[B:] for x in p] for p in feats.pyr])
+        else:  # a cropped reference, whole sources
+            ref, src = ViewFeatures.compute(net, batch["ref"]), ViewFeatures.compute(net, batch["src"])
     lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W), batch["depth0"], levels)
     gt = level_depths(batch["depth"])
     vis = visible_at_levels(batch["visible"])
     with torch.set_grad_enabled(train_er):
         res, conf = estimate_depth(net, ref, src, lines, opts, levels=levels, record=train_er)
     out = {}
-    loss = torch.zeros((), device=both.device)
+    loss = torch.zeros((), device=batch["ref"].device)
     if train_er:
         l_er, acc = er_loss(res.records, lines, gt, vis, opts.k)
         loss = loss + l_er
@@ -215,6 +223,9 @@ def main(argv=None):
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=128)
     ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--render-scales", default="1",
+                    help="comma list: scenes are rendered at these multiples of width x height in turn and "
+                         "the references cropped to width x height (sources stay whole)")
     ap.add_argument("--pool", type=int, default=64)
     ap.add_argument("--refresh-every", type=int, default=3, help="steps between two new scenes in the pool")
     ap.add_argument("--device", default="auto")
@@ -237,7 +248,9 @@ def main(argv=None):
     net.train()
     opts = SearchOptions()
     rng = np.random.default_rng(state["step"] * 7919 + 17)
-    pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views)
+    scales = tuple(int(x) for x in args.render_scales.split(","))
+    pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views,
+                     render_scales=scales)
     os.makedirs(os.path.dirname(os.path.abspath(args.log)), exist_ok=True)
     t_start = time.time()
     done = 0

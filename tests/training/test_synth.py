@@ -257,3 +257,21 @@ def test_cli_writes_scene_and_preview(tmp_path):
         assert os.path.exists(os.path.join(out, f)), f
     prev = cv2.imread(os.path.join(out, "preview.png"))
     assert prev.shape == (120, 240, 3)
+
+
+def test_remap_points_beyond_opencvs_row_limit():
+    """cv2.remap refuses maps of SHRT_MAX rows or more; large renders march more points than 512
+    columns x 32767 rows, so the sampler cuts them into pieces and must give the same values."""
+    rng = np.random.default_rng(0)
+    grid = rng.random((9, 9)).astype(np.float32)
+    M = 512 * 33000 + 7
+    x = np.full(M, 3.25, np.float32)
+    y = np.full(M, 5.5, np.float32)
+    x[-7:] = rng.uniform(0, 8, 7)
+    y[-7:] = rng.uniform(0, 8, 7)
+    out = synth._remap_points(grid, x, y, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    assert out.shape == (M,)
+    direct = cv2.remap(grid, x[-7:].reshape(1, 7), y[-7:].reshape(1, 7), cv2.INTER_LINEAR)[0]
+    assert np.allclose(out[-7:], direct) and np.allclose(out[:5], out[0])
+    tex = rng.integers(0, 255, (8, 8, 3), dtype=np.uint8)
+    assert synth._sample_level(tex, x[-7:], y[-7:]).shape == (7, 3)

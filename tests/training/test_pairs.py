@@ -1,0 +1,58 @@
+"""Training pairs: a cropped reference is the same camera looking at the same points (its K is
+shifted, nothing else), so its ground truth and visibility are the full view's, sliced."""
+import numpy as np
+import pytest
+
+from training.pairs import crop_reference, sample_pair, visibility
+from training.synth import make_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene(3, num_views=3, width=128, height=96)
+
+
+def test_crop_is_the_same_camera(scene):
+    v0, v1 = scene.views[0], scene.views[1]
+    rng = np.random.default_rng(5)
+    y0, x0, Kc = crop_reference(v0.depth, v0.K, (48, 64), rng)
+    assert y0 % 4 == 0 and x0 % 4 == 0 and 0 <= y0 <= 48 and 0 <= x0 <= 64
+    # a window pixel's ray through the shifted K is the full image's ray at (x0 + i, y0 + j)
+    i, j = 17, 30
+    ray_c = np.linalg.inv(Kc) @ [i + 0.5, j + 0.5, 1.0]
+    ray_f = np.linalg.inv(v0.K) @ [x0 + i + 0.5, y0 + j + 0.5, 1.0]
+    assert np.allclose(ray_c, ray_f)
+    full = visibility(v0.depth, v0.K, v0.cam_from_world, v1.depth, v1.K, v1.cam_from_world)
+    win = visibility(v0.depth[y0:y0 + 48, x0:x0 + 64], Kc, v0.cam_from_world,
+                     v1.depth, v1.K, v1.cam_from_world)
+    assert np.array_equal(win, full[y0:y0 + 48, x0:x0 + 64])
+    assert win.any()
+
+
+def test_sample_pair_crops_the_reference_only(scene):
+    p = sample_pair(scene.views, np.random.default_rng(0), crop=(48, 64))
+    assert p["ref_image"].shape == (48, 64, 3) and p["depth"].shape == (48, 64)
+    assert p["visible"].shape == (48, 64) and p["src_image"].shape == (96, 128, 3)
+    assert p["ref_image"].flags.c_contiguous and p["depth"].dtype == np.float32
+    d = p["depth"][p["depth"] > 0]
+    assert d.min() * 0.7 <= p["depth0"] <= d.max() * 1.4
+    # no crop asked, or a crop of the whole image: the pair is the full views
+    q = sample_pair(scene.views, np.random.default_rng(0), crop=(96, 128))
+    assert q["ref_image"].shape == (96, 128, 3) and np.array_equal(q["K_ref"], scene.views[0].K)
+
+
+def test_train_step_on_a_cropped_reference(scene):
+    import torch
+    from dels_blender.core.config import SearchOptions
+    from dels_blender.core.models import DelsNet, ModelConfig
+    from training.pairs import make_batch
+    from training.train import train_step
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig()).train()
+    rng = np.random.default_rng(1)
+    batch = make_batch([sample_pair(scene.views, rng, crop=(48, 64)) for _ in range(2)], "cpu")
+    assert batch["ref"].shape[-2:] == (48, 64) and batch["src"].shape[-2:] == (96, 128)
+    loss, m = train_step(net, batch, SearchOptions(), (2, 1, 0), True, True)
+    loss.backward()
+    assert torch.isfinite(loss) and 0 <= m["acc"] <= 1
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.fpn.parameters() if p.dim() > 1)
