@@ -78,11 +78,11 @@ class ScenePool:
             self.scenes[int(rng.integers(len(self.scenes)))] = self._make()
 
     def pairs(self, n: int, rng: np.random.Generator) -> list[dict]:
-        out = []
-        for _ in range(n):
-            sc = self.scenes[int(rng.integers(len(self.scenes)))]
-            out.append(sample_pair(sc.views, rng, crop=(self.height, self.width)))
-        return out
+        # one batch, one render scale: the whole sources of a batch are stacked
+        first = self.scenes[int(rng.integers(len(self.scenes)))]
+        same = [sc for sc in self.scenes if sc.views[0].image.shape == first.views[0].image.shape]
+        return [sample_pair(same[int(rng.integers(len(same)))].views, rng, crop=(self.height, self.width))
+                for _ in range(n)]
 
 
 def er_loss(records, lines, gt_levels, visible_levels, k: int):

@@ -56,3 +56,17 @@ def test_train_step_on_a_cropped_reference(scene):
     loss.backward()
     assert torch.isfinite(loss) and 0 <= m["acc"] <= 1
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.fpn.parameters() if p.dim() > 1)
+
+
+def test_a_batch_comes_from_one_render_scale():
+    from training.pairs import make_batch
+    from training.train import ScenePool
+    pool = ScenePool(3, seed0=0, width=32, height=32, views=3, render_scales=(1, 2))
+    assert {sc.views[0].image.shape[0] for sc in pool.scenes} == {32, 64}
+    rng = np.random.default_rng(0)
+    sizes = set()
+    for _ in range(6):
+        b = make_batch(pool.pairs(3, rng), "cpu")
+        assert b["ref"].shape[-2:] == (32, 32)
+        sizes.add(b["src"].shape[-1])
+    assert sizes == {32, 64}
