@@ -1,6 +1,7 @@
 """Where the search loses pixels: the network's decisions level by level against a perfect classifier.
 
     python -m training.diagnose --val 4 --size 640x480 --sources 2
+    python -m training.diagnose --scene ../shared/data/sun3d_room --refs 5 --sources 2   # a folder with ground truth
 
 Per source of each validation scene (before fusion), the share of pixels within 2 % relative depth
 error when the network decides at every level, when an oracle (the true partition) decides at one
@@ -63,24 +64,29 @@ def diagnose_pair(net, ref_feats, src_feats, lines, gt: np.ndarray, opts) -> dic
     return out
 
 
-def diagnose(net, scenes, num_sources: int, opts) -> dict:
-    """scenes: (Scene, {reference name: depth}) as `evaluate.validation_scenes` yields them."""
+def diagnose(net, scenes, num_sources: int, opts, max_size: int = 0) -> dict:
+    """scenes: (Scene, {reference name: depth}) as `evaluate.validation_scenes` or
+    `evaluate.load_folder` give them; views are processed as the pipeline does (`prepare_view`,
+    longest side max_size, 0 = as they are) and the ground truth taken to that size."""
     import torch
     from dels_blender.core.estimate import ViewFeatures, level_lines
     from dels_blender.core.initial_depth import initial_depth
+    from dels_blender.core.io.images import prepare_view
     from dels_blender.core.pipeline import image_tensor
     from dels_blender.core.view_selection import select_sources
+    from training.evaluate import gt_at
     ca2: dict[str, list] = {k: [] for k in RUNS}
     levels: dict[str, np.ndarray] = {}
 
     with torch.no_grad():
         for scene, gts in scenes:
             for ref_name, gt in gts.items():
-                ref = scene.view(ref_name)
-                d0 = initial_depth(ref, scene)
+                d0 = initial_depth(scene.view(ref_name), scene)
+                ref = prepare_view(scene.view(ref_name), max_size)
+                gt = gt_at(gt, (ref.height, ref.width))
                 fr = ViewFeatures.compute(net, image_tensor(ref, "cpu"))
                 for s in select_sources(scene, ref_name, num_sources):
-                    src = scene.view(s)
+                    src = prepare_view(scene.view(s), max_size)
                     lines = level_lines(torch.tensor(ref.K)[None], torch.tensor(src.K)[None],
                                         torch.tensor(ref.cam_from_world)[None], torch.tensor(src.cam_from_world)[None],
                                         (ref.height, ref.width), torch.tensor([d0], dtype=torch.float64))
@@ -102,10 +108,13 @@ def main(argv=None):
     import torch
     from dels_blender.core.config import SearchOptions
     from dels_blender.core.weights_io import load_weights
-    from training.evaluate import emit_report, validation_scenes
+    from training.evaluate import emit_report, load_folder, validation_scenes
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--val", type=int, default=4, help="number of validation scenes")
     ap.add_argument("--size", default="640x480")
+    ap.add_argument("--scene", help="a folder with sparse/, images/, depth_gt/ instead of the validation split")
+    ap.add_argument("--refs", type=int, default=5, help="with --scene: its first references of pairs.txt")
+    ap.add_argument("--max-size", type=int, default=640, help="with --scene: longest image side")
     ap.add_argument("--sources", type=int, default=2, help="sources per reference")
     ap.add_argument("--weights")
     ap.add_argument("--threads", type=int, default=0)
@@ -115,7 +124,12 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     w, h = (int(x) for x in args.size.split("x"))
     net = load_weights(args.weights, "cpu")
-    report = diagnose(net, validation_scenes(args.val, w, h), args.sources, SearchOptions())
+    if args.scene:
+        scene, gts = load_folder(args.scene)
+        refs = [r for r in (list(scene.pairs) if scene.pairs else scene.names()) if r in gts][:args.refs]
+        report = diagnose(net, [(scene, {r: gts[r] for r in refs})], args.sources, SearchOptions(), args.max_size)
+    else:
+        report = diagnose(net, validation_scenes(args.val, w, h), args.sources, SearchOptions())
     emit_report(report, args.json)
 
 

@@ -120,19 +120,25 @@ class JobOperator:
     def busy(cls) -> bool:
         return STATE["running"]
 
+    def _prepare_or_report(self, context):
+        """The job's work, or None after a one-line report (another job runs, or bad input)."""
+        if STATE["running"]:
+            self.report({"ERROR"}, "Another DELS job is running")
+            return None
+        try:
+            return self.prepare(context)
+        except DelsError as e:
+            self.report({"ERROR"}, one_line(e))
+            return None
+
     # -- synchronous path -------------------------------------------------------------------
     def execute(self, context):
         if getattr(self, "_modal_after_select", False):
             # came back from the file browser of an interactive invoke: run as a modal job
             self._modal_after_select = False
             return self.start_modal(context)
-        if STATE["running"]:
-            self.report({"ERROR"}, "Another DELS job is running")
-            return {"CANCELLED"}
-        try:
-            work = self.prepare(context)
-        except DelsError as e:
-            self.report({"ERROR"}, one_line(e))
+        work = self._prepare_or_report(context)
+        if work is None:
             return {"CANCELLED"}
         last = [0.0]
 
@@ -160,13 +166,8 @@ class JobOperator:
         return self.start_modal(context)
 
     def start_modal(self, context):
-        if STATE["running"]:
-            self.report({"ERROR"}, "Another DELS job is running")
-            return {"CANCELLED"}
-        try:
-            work = self.prepare(context)
-        except DelsError as e:
-            self.report({"ERROR"}, one_line(e))
+        work = self._prepare_or_report(context)
+        if work is None:
             return {"CANCELLED"}
         self._job = Job(work).start()
         STATE.update(running=True, label=self.job_label, fraction=0.0, message="Starting...",

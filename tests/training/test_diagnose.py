@@ -20,3 +20,19 @@ def test_oracle_bounds_an_untrained_network():
     lv = rep["network accuracy on inner truths (level.iteration)"]
     assert {k.split(".")[0] for k in lv} == {"0", "1", "2"}
     assert all(0.0 <= v["exact"] <= v["within 1"] <= 1.0 for v in lv.values())
+
+
+def test_a_scene_folder_is_diagnosed_at_the_asked_size(tmp_path):
+    """--scene: the bundled sample's first reference, processed at 160 px as the pipeline would, with
+    its ground truth taken to that size; the shipped weights and the oracle both decide."""
+    import json
+    from training import diagnose as diag
+    from training.evaluate import SAMPLE
+    out = tmp_path / "d.json"
+    diag.main(["--scene", SAMPLE, "--refs", "1", "--sources", "1", "--max-size", "160", "--json", str(out)])
+    rep = json.loads(out.read_text())
+    ca = rep["ca<2% per source"]
+    assert rep["pairs"] == 1 and set(ca) == set(RUNS)
+    assert ca["oracle"] > 0.2 and ca["oracle"] >= ca["network"]
+    active = rep["network accuracy on inner truths (level.iteration)"]["0.0"]["active"]
+    assert 0 < active <= 160 * 120
