@@ -12,7 +12,8 @@ the end (`--cnet-only`), as the paper trains it after ER-Net.
 
 Pixel scale: the references are 160x128 windows of scenes rendered at 1, 2, 4 and 4 times that
 size in turn (`--render-scales`), with their whole sources, so the fine levels learn the pixel
-scale of 640x480 photos at the cost of a 160x128 reference (session 4; before, whole 160x128 views).
+scale of 640x480 photos at the cost of a 160x128 reference (session 4's default; the shipped weights
+were trained on whole 160x128 views, `--render-scales 1`).
 
 The shipped weights go to dels_blender/core/weights/dels_mvs.safetensors; the optimiser state and
 step counter to training/checkpoint/train_state.pt beside them (not shipped in the add-on).
@@ -224,7 +225,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=0, help="steps to run in this call")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=1e-4,
-                    help="the shipped weights' current rate (5e-4 to step 3400, 2e-4 to 5074, then 1e-4)")
+                    help="the rate of the latest runs (the shipped weights: 5e-4 to step 3400, then 2e-4 to 5074)")
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=128)
     ap.add_argument("--views", type=int, default=4)
