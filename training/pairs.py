@@ -81,14 +81,30 @@ def crop_reference(view_depth: np.ndarray, K: np.ndarray, size: tuple[int, int],
     return y0, x0, Kc
 
 
+def perturb_camera(cam_from_world: np.ndarray, K: np.ndarray, max_px: float, rng: np.random.Generator) -> np.ndarray:
+    """cam_from_world turned about its own centre by a random axis and an angle that moves the image
+    by up to max_px pixels (uniform): the calibration error of real photographs (sun3d's poses leave
+    about 6 px). The centre stays where it is."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = rng.uniform(0.0, max_px) / float(K[0, 0])
+    A = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + np.sin(angle) * A + (1 - np.cos(angle)) * A @ A
+    out = cam_from_world.copy()
+    out[:3] = R @ cam_from_world[:3]
+    return out
+
+
 def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
-                crop: tuple[int, int] | None = None) -> dict:
+                crop: tuple[int, int] | None = None, pose_noise_px: float = 0.0) -> dict:
     """A random (reference, source) pair of one scene and a random constant initial depth.
 
     views: sequence with .image [H,W,3] uint8, .depth [H,W], .K, .cam_from_world.
     crop: (h, w) of a random window of the reference; the source stays whole, so the window is
     matched at the pixel scale of the full image (training at the evaluation resolution for the
     cost of the window).
+    pose_noise_px: the source camera handed to the network is off by up to this many pixels
+    (`perturb_camera`); the depth, and so the labels, and the visibility stay the true geometry's.
     """
     n = len(views)
     r = 0 if ref_index is None else ref_index
@@ -104,6 +120,7 @@ def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
     lo, hi = (float(d.min()), float(d.max())) if d.size else (1.0, 2.0)
     # a random constant start inside a widened depth range, as the paper trains
     d0 = float(np.exp(rng.uniform(np.log(lo * 0.7), np.log(hi * 1.4))))
+    T_src = perturb_camera(vs.cam_from_world, vs.K, pose_noise_px, rng) if pose_noise_px > 0 else vs.cam_from_world
     return dict(ref_image=np.ascontiguousarray(image), src_image=vs.image, K_ref=K, K_src=vs.K,
-                T_ref=vr.cam_from_world, T_src=vs.cam_from_world, depth=np.ascontiguousarray(depth, np.float32),
+                T_ref=vr.cam_from_world, T_src=T_src, depth=np.ascontiguousarray(depth, np.float32),
                 visible=vis, depth0=d0)

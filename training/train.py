@@ -61,11 +61,12 @@ class ScenePool:
     not free, so each scene is reused for several steps (different sources and start depths)."""
 
     def __init__(self, size: int, seed0: int, width: int, height: int, views: int,
-                 render_scales: tuple[int, ...] = (1,)):
+                 render_scales: tuple[int, ...] = (1,), pose_noise_px: float = 0.0):
         from . import synth
         self.synth = synth
         self.size, self.width, self.height, self.views = size, width, height, views
         self.render_scales = tuple(render_scales)
+        self.pose_noise_px = pose_noise_px
         self.next_seed = seed0
         self.scenes = [self._make() for _ in range(size)]
 
@@ -86,8 +87,8 @@ class ScenePool:
         # one batch, one render scale: the whole sources of a batch are stacked
         first = self.scenes[int(rng.integers(len(self.scenes)))]
         same = [sc for sc in self.scenes if sc.views[0].image.shape == first.views[0].image.shape]
-        return [sample_pair(same[int(rng.integers(len(same)))].views, rng, crop=(self.height, self.width))
-                for _ in range(n)]
+        return [sample_pair(same[int(rng.integers(len(same)))].views, rng, crop=(self.height, self.width),
+                            pose_noise_px=self.pose_noise_px) for _ in range(n)]
 
 
 def er_loss(records, lines, gt_levels, visible_levels, k: int):
@@ -232,6 +233,9 @@ def main(argv=None):
     ap.add_argument("--render-scales", default="1,2,4,4",
                     help="comma list: scenes are rendered at these multiples of width x height in turn and "
                          "the references cropped to width x height (sources stay whole)")
+    ap.add_argument("--pose-noise", type=float, default=0.0, metavar="PX",
+                    help="turn each source camera by up to PX pixels' worth (labels stay the true "
+                         "geometry's): tolerance of calibration error; 0 = exact cameras")
     ap.add_argument("--pool", type=int, default=64)
     ap.add_argument("--refresh-every", type=int, default=3, help="steps between two new scenes in the pool")
     ap.add_argument("--device", default="auto")
@@ -256,7 +260,7 @@ def main(argv=None):
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     scales = tuple(int(x) for x in args.render_scales.split(","))
     pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views,
-                     render_scales=scales)
+                     render_scales=scales, pose_noise_px=args.pose_noise)
     os.makedirs(os.path.dirname(os.path.abspath(args.log)), exist_ok=True)
     t_start = time.time()
     done = 0

@@ -70,3 +70,19 @@ def test_a_batch_comes_from_one_render_scale():
         assert b["ref"].shape[-2:] == (32, 32)
         sizes.add(b["src"].shape[-1])
     assert sizes == {32, 64}
+
+
+def test_pose_noise_turns_the_source_about_its_centre(scene):
+    from training.pairs import perturb_camera
+    v1 = scene.views[1]
+    rng = np.random.default_rng(2)
+    T = perturb_camera(v1.cam_from_world, v1.K, 4.0, rng)
+    R0, t0, R, t = v1.cam_from_world[:3, :3], v1.cam_from_world[:3, 3], T[:3, :3], T[:3, 3]
+    assert np.allclose(R @ R.T, np.eye(3)) and np.allclose(-R.T @ t, -R0.T @ t0)   # same centre
+    angle = np.arccos(np.clip((np.trace(R @ R0.T) - 1) / 2, -1, 1))
+    assert 0 < angle * v1.K[0, 0] <= 4.0 + 1e-9                                     # at most 4 px
+    # the network gets the turned camera; labels and visibility stay the true geometry's
+    a = sample_pair(scene.views, np.random.default_rng(7), pose_noise_px=3.0)
+    b = sample_pair(scene.views, np.random.default_rng(7))
+    assert not np.allclose(a["T_src"], b["T_src"]) and np.array_equal(a["visible"], b["visible"])
+    assert np.array_equal(a["depth"], b["depth"]) and a["depth0"] == b["depth0"]

@@ -12,7 +12,7 @@ def test_train_resume(tmp_path):
     w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
     # two scenes: one at the training size, one rendered at twice it (cropped reference, whole source)
     common = ["--batch", "2", "--width", "64", "--height", "48", "--views", "3", "--pool", "3",
-              "--render-scales", "1,2", "--weights", w, "--state", st, "--log", log, "--save-every", "1000"]
+              "--render-scales", "1,2", "--pose-noise", "2", "--weights", w, "--state", st, "--log", log, "--save-every", "1000"]
     train.main(["--fresh", "--steps", "2"] + common)
     a = load_weights(w)
     assert weights_info(w)["er_steps"] == 2
