@@ -108,7 +108,7 @@ def main(argv=None):
     import torch
     from dels_blender.core.config import SearchOptions
     from dels_blender.core.weights_io import load_weights
-    from training.evaluate import emit_report, load_folder, validation_scenes
+    from training.evaluate import default_references, emit_report, load_folder, validation_scenes
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--val", type=int, default=4, help="number of validation scenes")
     ap.add_argument("--size", default="640x480")
@@ -126,7 +126,7 @@ def main(argv=None):
     net = load_weights(args.weights, "cpu")
     if args.scene:
         scene, gts = load_folder(args.scene)
-        refs = [r for r in (list(scene.pairs) if scene.pairs else scene.names()) if r in gts][:args.refs]
+        refs = [r for r in default_references(scene) if r in gts][:args.refs]
         report = diagnose(net, [(scene, {r: gts[r] for r in refs})], args.sources, SearchOptions(), args.max_size)
     else:
         report = diagnose(net, validation_scenes(args.val, w, h), args.sources, SearchOptions())

@@ -163,6 +163,11 @@ def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None) -> dict:
     return out
 
 
+def default_references(scene) -> list[str]:
+    """The references a scene folder is evaluated on: those of its pairs.txt, else every view."""
+    return list(scene.pairs) if scene.pairs else scene.names()
+
+
 def load_folder(root: str):
     """A scene folder: sparse/ + images/ + depth_gt/ (16-bit PNG in mm, or .npy in model units),
     pairs.txt / pair.txt if present."""
@@ -259,7 +264,7 @@ def main(argv=None):
         report["validation"]["scenes"] = len(rows)
     if args.scene:
         scene, gts = load_folder(args.scene)
-        refs = args.refs.split(",") if args.refs else (list(scene.pairs) if scene.pairs else scene.names())
+        refs = args.refs.split(",") if args.refs else default_references(scene)
         refs = [r for r in refs if r in gts] if gts else refs
         cfg = DelsConfig(num_sources=args.num_sources, max_size=args.max_size, device=args.device, refs=refs,
                          depth_hint=args.depth_hint, search=search, fusion=FusionOptions(beta=args.beta, fuse_all=False))

@@ -85,11 +85,9 @@ def perturb_camera(cam_from_world: np.ndarray, K: np.ndarray, max_px: float, rng
     """cam_from_world turned about its own centre by a random axis and an angle that moves the image
     by up to max_px pixels (uniform): the calibration error of real photographs (sun3d's poses leave
     about 6 px). The centre stays where it is."""
+    from .synth import _rot_axis
     axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    angle = rng.uniform(0.0, max_px) / float(K[0, 0])
-    A = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    R = np.eye(3) + np.sin(angle) * A + (1 - np.cos(angle)) * A @ A
+    R = _rot_axis(axis, rng.uniform(0.0, max_px) / float(K[0, 0]))
     out = cam_from_world.copy()
     out[:3] = R @ cam_from_world[:3]
     return out
