@@ -103,8 +103,10 @@ def per_source_metrics(vr, gt) -> list[dict]:
 
 
 def summarize(rows: list[dict]) -> dict:
+    """Mean of each figure over rows (NaN ignored); nested dicts (the β sweep) are averaged key by key."""
     keys = rows[0].keys() if rows else []
-    return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
+    return {k: summarize([r[k] for r in rows]) if isinstance(rows[0][k], dict)
+            else float(np.nanmean([r[k] for r in rows])) for k in keys}
 
 
 def emit_report(report: dict, json_path=None) -> None:
@@ -133,30 +135,49 @@ def preview_strip(vr, gt: np.ndarray) -> np.ndarray:
                            colorize_confidence(vr.confidence)], 1)
 
 
-def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None) -> dict:
-    """Run the pipeline on the scene's references (cfg.refs) and score against gts {name: depth}."""
-    from dels_blender.core.pipeline import reconstruct
-    t = time.time()
-    res = reconstruct(scene, cfg, keep_candidates=True, model=model)
-    secs = time.time() - t
-    per_view, per_src = [], []
-    est_pts, gt_pts = [], []
-    for vr in res.views:
+def filtered_scores(views, gts: dict, beta: float) -> dict:
+    """PEERS.md's depth figures and F-scores of ViewResults whose depth is kept where the fused
+    confidence is at least beta (exactly the pipeline's β filter, applied afterwards)."""
+    per_view, est_pts, gt_pts = [], [], []
+    for vr in views:
         gt_r = gt_at(gts[vr.name], vr.depth.shape)
-        per_view.append(depth_metrics(vr.depth, gt_r))
-        per_src += per_source_metrics(vr, gt_r)
-        est_pts.append(backproject_world(vr.depth, vr.K, vr.cam_from_world, (vr.depth > 0) & (gt_r > 0)))
+        depth = np.where(vr.confidence >= beta, vr.depth, 0).astype(vr.depth.dtype)
+        per_view.append(depth_metrics(depth, gt_r))
+        est_pts.append(backproject_world(depth, vr.K, vr.cam_from_world, (depth > 0) & (gt_r > 0)))
         gt_pts.append(backproject_world(gt_r, vr.K, vr.cam_from_world, gt_r > 0))
-        if previews:
-            from dels_blender.core.outputs import write_png
-            write_png(os.path.join(previews, f"{vr.stem}_depth.png"), preview_strip(vr, gt_r))
     out = summarize(per_view)
     med = float(np.median(np.concatenate([g[g > 0] for g in gts.values()])))
     E, G = np.concatenate(est_pts), np.concatenate(gt_pts)
     for pct in (1, 2):
         f, p, r = fscore(E, G, med * pct / 100)
         out[f"F@{pct}%"], out[f"P@{pct}%"], out[f"R@{pct}%"] = f, p, r
+    return out
+
+
+def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=()) -> dict:
+    """Run the pipeline on the scene's references (cfg.refs) and score against gts {name: depth}.
+
+    betas: further β filters to score from the same run (under "by_beta"; 0 = the raw fused depth,
+    as PEERS.md's "raw"); the headline figures stay those of cfg.fusion.beta."""
+    import dataclasses
+    from dels_blender.core.pipeline import reconstruct
+    beta = cfg.fusion.beta
+    run_cfg = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, beta=min((beta, *betas))))
+    t = time.time()
+    res = reconstruct(scene, run_cfg, keep_candidates=True, model=model)
+    secs = time.time() - t
+    out = filtered_scores(res.views, gts, beta)
+    per_src = []
+    for vr in res.views:
+        gt_r = gt_at(gts[vr.name], vr.depth.shape)
+        per_src += per_source_metrics(vr, gt_r)
+        if previews:
+            from dels_blender.core.outputs import write_png
+            shown = dataclasses.replace(vr, depth=np.where(vr.confidence >= beta, vr.depth, 0))
+            write_png(os.path.join(previews, f"{vr.stem}_depth.png"), preview_strip(shown, gt_r))
     out.update({f"src_{k}": v for k, v in summarize(per_src).items()})
+    if betas:
+        out["by_beta"] = {f"{b:g}": filtered_scores(res.views, gts, b) for b in sorted(set(betas))}
     out["s/map"] = secs / max(len(res.views), 1)
     out["peak_rss_gb"] = res.summary["peak_rss_gb"]
     out["views"] = len(res.views)
@@ -240,6 +261,8 @@ def main(argv=None):
     ap.add_argument("--num-sources", type=int, default=4)
     ap.add_argument("--max-size", type=int, default=640)
     ap.add_argument("--beta", type=float, default=FusionOptions.beta)
+    ap.add_argument("--betas", default="",
+                    help="comma list of further β filters scored from the same run (0 = raw), under by_beta")
     ap.add_argument("--iterations", default="paper",
                     help="search iterations I0,I1,I2 (full, half, quarter) or a preset name: "
                          + ", ".join(ITERATION_PRESETS))
@@ -249,6 +272,7 @@ def main(argv=None):
     ap.add_argument("--sample", action="store_true",
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
     args = ap.parse_args(argv)
+    betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
     iters = ITERATION_PRESETS.get(args.iterations) or tuple(int(x) for x in args.iterations.split(","))
     search = SearchOptions(iterations=iters)
     model = load_weights(args.weights, "cpu")
@@ -259,7 +283,7 @@ def main(argv=None):
         for scene, gts in validation_scenes(args.val, w, h):
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
                              refs=list(gts), search=search, fusion=FusionOptions(beta=args.beta, fuse_all=False))
-            rows.append(evaluate_scene(scene, gts, cfg, model=model))
+            rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas))
         report["validation"] = summarize(rows)
         report["validation"]["scenes"] = len(rows)
     if args.scene:
@@ -272,7 +296,7 @@ def main(argv=None):
             os.makedirs(args.previews, exist_ok=True)
         if gts:
             report[os.path.basename(os.path.normpath(args.scene))] = evaluate_scene(
-                scene, gts, cfg, previews=args.previews, model=model)
+                scene, gts, cfg, previews=args.previews, model=model, betas=betas)
     if args.sample:
         report["sample"] = evaluate_sample(model=model)
         if not args.weights:
