@@ -2,12 +2,16 @@
 
     python -m training.diagnose --val 4 --size 640x480 --sources 2
     python -m training.diagnose --scene ../shared/data/sun3d_room --refs 5 --sources 2   # a folder with ground truth
+    python -m training.diagnose --val 3 --camera-error 0,2,4,6    # tolerance of camera error
 
 Per source of each validation scene (before fusion), the share of pixels within 2 % relative depth
 error when the network decides at every level, when an oracle (the true partition) decides at one
 level or at the fine levels 1 and 0, and when the oracle decides everywhere (what the search, its
 iteration budget and the initial depth allow at all). Also per level and iteration: the network's
 accuracy on the pixels whose true partition is an inner one, exactly and within one partition.
+With --camera-error: instead, the network's share within 2 % per source when the source camera it
+is given is turned (random axis, seeded) so that its image moves by each of the given pixel counts;
+real photographs' poses are off by some pixels (sun3d's by about 6).
 """
 from __future__ import annotations
 
@@ -64,37 +68,69 @@ def diagnose_pair(net, ref_feats, src_feats, lines, gt: np.ndarray, opts) -> dic
     return out
 
 
-def diagnose(net, scenes, num_sources: int, opts, max_size: int = 0) -> dict:
-    """scenes: (Scene, {reference name: depth}) as `evaluate.validation_scenes` or
-    `evaluate.load_folder` give them; views are processed as the pipeline does (`prepare_view`,
-    longest side max_size, 0 = as they are) and the ground truth taken to that size."""
-    import torch
-    from dels_blender.core.estimate import ViewFeatures, level_lines
+def _pairs(net, scenes, num_sources: int, max_size: int):
+    """(reference features, source features, prepared ref, prepared source, initial depth, gt) per
+    pair, views processed as the pipeline does (`prepare_view`) and the ground truth taken to size."""
+    from dels_blender.core.estimate import ViewFeatures
     from dels_blender.core.initial_depth import initial_depth
     from dels_blender.core.io.images import prepare_view
     from dels_blender.core.pipeline import image_tensor
     from dels_blender.core.view_selection import select_sources
     from training.evaluate import gt_at
+    for scene, gts in scenes:
+        for ref_name, gt in gts.items():
+            d0 = initial_depth(scene.view(ref_name), scene)
+            ref = prepare_view(scene.view(ref_name), max_size)
+            gt = gt_at(gt, (ref.height, ref.width))
+            fr = ViewFeatures.compute(net, image_tensor(ref, "cpu"))
+            for s in select_sources(scene, ref_name, num_sources):
+                src = prepare_view(scene.view(s), max_size)
+                yield fr, ViewFeatures.compute(net, image_tensor(src, "cpu")), ref, src, d0, gt
+
+
+def _lines(ref, src, d0, cam_from_world_src=None):
+    import torch
+    from dels_blender.core.estimate import level_lines
+    T = src.cam_from_world if cam_from_world_src is None else cam_from_world_src
+    return level_lines(torch.tensor(ref.K)[None], torch.tensor(src.K)[None], torch.tensor(ref.cam_from_world)[None],
+                       torch.tensor(T)[None], (ref.height, ref.width), torch.tensor([d0], dtype=torch.float64))
+
+
+def camera_error_curve(net, scenes, num_sources: int, pixels, opts, max_size: int = 0, seed: int = 0) -> dict:
+    """Per-source share within 2 % when the source camera handed to the search is turned by each
+    of `pixels` (`pairs.turn_camera`, one random axis per pair and error); the truth is unchanged."""
+    import torch
+    from dels_blender.core.estimate import estimate_depth
+    from training.pairs import turn_camera
+    rng = np.random.default_rng(seed)
+    ca2: dict[float, list] = {float(p): [] for p in pixels}
+    with torch.no_grad():
+        for fr, fs, ref, src, d0, gt in _pairs(net, scenes, num_sources, max_size):
+            V = gt > 0
+            for px in ca2:
+                T = turn_camera(src.cam_from_world, src.K, rng.normal(size=3), px) if px else None
+                res, _ = estimate_depth(net, fr, fs, _lines(ref, src, d0, T), opts)
+                d = res.depth[0].double().numpy()
+                rel = np.where((d > 0) & V, np.abs(d - gt) / np.maximum(gt, 1e-12), np.inf)
+                ca2[px].append(float((rel[V] < 0.02).mean()) if V.any() else float("nan"))
+    return {"ca<2% per source at camera error (px)": {f"{k:g}": round(float(np.nanmean(v)), 4) for k, v in ca2.items()},
+            "pairs": len(next(iter(ca2.values())))}
+
+
+def diagnose(net, scenes, num_sources: int, opts, max_size: int = 0) -> dict:
+    """scenes: (Scene, {reference name: depth}) as `evaluate.validation_scenes` or
+    `evaluate.load_folder` give them; views are processed as the pipeline does (`prepare_view`,
+    longest side max_size, 0 = as they are) and the ground truth taken to that size."""
+    import torch
     ca2: dict[str, list] = {k: [] for k in RUNS}
     levels: dict[str, np.ndarray] = {}
-
     with torch.no_grad():
-        for scene, gts in scenes:
-            for ref_name, gt in gts.items():
-                d0 = initial_depth(scene.view(ref_name), scene)
-                ref = prepare_view(scene.view(ref_name), max_size)
-                gt = gt_at(gt, (ref.height, ref.width))
-                fr = ViewFeatures.compute(net, image_tensor(ref, "cpu"))
-                for s in select_sources(scene, ref_name, num_sources):
-                    src = prepare_view(scene.view(s), max_size)
-                    lines = level_lines(torch.tensor(ref.K)[None], torch.tensor(src.K)[None],
-                                        torch.tensor(ref.cam_from_world)[None], torch.tensor(src.cam_from_world)[None],
-                                        (ref.height, ref.width), torch.tensor([d0], dtype=torch.float64))
-                    r = diagnose_pair(net, fr, ViewFeatures.compute(net, image_tensor(src, "cpu")), lines, gt, opts)
-                    for k, v in r["ca2"].items():
-                        ca2[k].append(v)
-                    for k, v in r["levels"].items():
-                        levels[k] = levels.get(k, np.zeros(4)) + np.array(v)
+        for fr, fs, ref, src, d0, gt in _pairs(net, scenes, num_sources, max_size):
+            r = diagnose_pair(net, fr, fs, _lines(ref, src, d0), gt, opts)
+            for k, v in r["ca2"].items():
+                ca2[k].append(v)
+            for k, v in r["levels"].items():
+                levels[k] = levels.get(k, np.zeros(4)) + np.array(v)
     report = {"ca<2% per source": {k: round(float(np.mean(v)), 4) for k, v in ca2.items()}, "pairs": len(ca2["network"])}
     report["network accuracy on inner truths (level.iteration)"] = {
         k: {"active": int(v[0]), "inner share": round(v[1] / max(v[0], 1), 3), "exact": round(v[2] / max(v[1], 1), 3),
@@ -118,6 +154,8 @@ def main(argv=None):
     ap.add_argument("--sources", type=int, default=2, help="sources per reference")
     ap.add_argument("--weights")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--camera-error", metavar="PX,...",
+                    help="report the network's tolerance of source-camera error of these pixel counts instead")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args(argv)
     if args.threads:
@@ -127,9 +165,14 @@ def main(argv=None):
     if args.scene:
         scene, gts = load_folder(args.scene)
         refs = [r for r in default_references(scene) if r in gts][:args.refs]
-        report = diagnose(net, [(scene, {r: gts[r] for r in refs})], args.sources, SearchOptions(), args.max_size)
+        scenes, max_size = [(scene, {r: gts[r] for r in refs})], args.max_size
     else:
-        report = diagnose(net, validation_scenes(args.val, w, h), args.sources, SearchOptions())
+        scenes, max_size = validation_scenes(args.val, w, h), 0
+    if args.camera_error:
+        pixels = [float(x) for x in args.camera_error.split(",")]
+        report = camera_error_curve(net, scenes, args.sources, pixels, SearchOptions(), max_size)
+    else:
+        report = diagnose(net, scenes, args.sources, SearchOptions(), max_size)
     emit_report(report, args.json)
 
 

@@ -238,13 +238,13 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
                               "weights", "sample_metrics.json")
 
 
-def evaluate_sample(weights=None, model=None) -> dict:
+def evaluate_sample(weights=None, model=None, betas=()) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px)."""
     from dels_blender.core.config import DelsConfig, FusionOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), fusion=FusionOptions(fuse_all=False))
-    return evaluate_scene(scene, gts, cfg, model=model)
+    return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
 
 def main(argv=None):
@@ -298,7 +298,7 @@ def main(argv=None):
             report[os.path.basename(os.path.normpath(args.scene))] = evaluate_scene(
                 scene, gts, cfg, previews=args.previews, model=model, betas=betas)
     if args.sample:
-        report["sample"] = evaluate_sample(model=model)
+        report["sample"] = evaluate_sample(model=model, betas=betas)
         if not args.weights:
             keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}

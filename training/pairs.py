@@ -81,16 +81,19 @@ def crop_reference(view_depth: np.ndarray, K: np.ndarray, size: tuple[int, int],
     return y0, x0, Kc
 
 
-def perturb_camera(cam_from_world: np.ndarray, K: np.ndarray, max_px: float, rng: np.random.Generator) -> np.ndarray:
-    """cam_from_world turned about its own centre by a random axis and an angle that moves the image
-    by up to max_px pixels (uniform): the calibration error of real photographs (sun3d's poses leave
-    about 6 px). The centre stays where it is."""
+def turn_camera(cam_from_world: np.ndarray, K: np.ndarray, axis: np.ndarray, px: float) -> np.ndarray:
+    """cam_from_world turned about its own centre by the angle that moves the image by px pixels at
+    the focal distance (axis in camera coordinates); the centre stays where it is."""
     from .synth import _rot_axis
-    axis = rng.normal(size=3)
-    R = _rot_axis(axis, rng.uniform(0.0, max_px) / float(K[0, 0]))
     out = cam_from_world.copy()
-    out[:3] = R @ cam_from_world[:3]
+    out[:3] = _rot_axis(np.asarray(axis, float), px / float(K[0, 0])) @ cam_from_world[:3]
     return out
+
+
+def perturb_camera(cam_from_world: np.ndarray, K: np.ndarray, max_px: float, rng: np.random.Generator) -> np.ndarray:
+    """`turn_camera` about a random axis by up to max_px pixels (uniform): the calibration error of
+    real photographs (sun3d's poses leave about 6 px)."""
+    return turn_camera(cam_from_world, K, rng.normal(size=3), rng.uniform(0.0, max_px))
 
 
 def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,

@@ -36,3 +36,17 @@ def test_a_scene_folder_is_diagnosed_at_the_asked_size(tmp_path):
     assert ca["oracle"] > 0.2 and ca["oracle"] >= ca["network"]
     active = rep["network accuracy on inner truths (level.iteration)"]["0.0"]["active"]
     assert 0 < active <= 160 * 120
+
+
+def test_camera_error_costs_the_network_pixels():
+    """With the true camera the curve is the diagnosis' network run; a camera turned by 8 px at
+    160x128 (5 % of the width) leaves the shipped network far fewer pixels within 2 %."""
+    from dels_blender.core.weights_io import load_weights
+    from training.diagnose import camera_error_curve
+    net = load_weights(None, "cpu")
+    rep = camera_error_curve(net, validation_scenes(1, 160, 128), 1, (0, 8), SearchOptions())
+    ca = rep["ca<2% per source at camera error (px)"]
+    assert rep["pairs"] == 1 and set(ca) == {"0", "8"}
+    base = diagnose(net, validation_scenes(1, 160, 128), 1, SearchOptions())["ca<2% per source"]["network"]
+    assert ca["0"] == base
+    assert ca["8"] < 0.5 * ca["0"]

@@ -86,3 +86,20 @@ def test_pose_noise_turns_the_source_about_its_centre(scene):
     b = sample_pair(scene.views, np.random.default_rng(7))
     assert not np.allclose(a["T_src"], b["T_src"]) and np.array_equal(a["visible"], b["visible"])
     assert np.array_equal(a["depth"], b["depth"]) and a["depth0"] == b["depth0"]
+
+
+def test_turn_camera_moves_the_image_by_the_asked_pixels(scene):
+    """Turned about its own y axis by 5 px' worth, the camera sees a far point 5 px to the side."""
+    from training.pairs import turn_camera
+    v = scene.views[0]
+    R, t = v.cam_from_world[:3, :3], v.cam_from_world[:3, 3]
+    centre = -R.T @ t
+    X = centre + R.T @ np.array([0.0, 0.0, 1e3])          # on the optical axis, far away
+    T = turn_camera(v.cam_from_world, v.K, np.array([0.0, 1.0, 0.0]), 5.0)
+
+    def pix(cam):
+        q = v.K @ (cam[:3, :3] @ X + cam[:3, 3])
+        return q[:2] / q[2]
+    shift = pix(T) - pix(v.cam_from_world)
+    assert abs(np.hypot(*shift) - 5.0) < 0.01 and abs(shift[1]) < 1e-6
+    assert np.allclose(-T[:3, :3].T @ T[:3, 3], centre)
