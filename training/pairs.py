@@ -45,6 +45,35 @@ def visibility(depth_ref: np.ndarray, K_ref: np.ndarray, T_ref: np.ndarray,
     return vis.reshape(H, W)
 
 
+def match_depth(depth_ref: np.ndarray, K_ref: np.ndarray, T_ref: np.ndarray, K_src: np.ndarray,
+                T_true: np.ndarray, T_given: np.ndarray) -> np.ndarray:
+    """[H, W] depth along each reference ray whose projection through the source camera T_given
+    is closest to where the true point appears (its projection through T_true): the depth a
+    perfect matcher reports when the source's pose is off (the along-line part of the error cannot
+    be seen in the images; the across-line part is what the network must tolerate). 0 where the
+    true depth is 0 or the answer is not in front of the reference."""
+    H, W = depth_ref.shape
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    z = depth_ref.ravel().astype(np.float64)
+    rays = np.linalg.inv(K_ref) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    Tinv = np.linalg.inv(T_ref)
+    m_h = K_src @ ((T_true @ Tinv)[:3, :3] @ (rays * z) + (T_true @ Tinv)[:3, 3:])
+    rel = T_given @ Tinv
+    A = K_src @ (rel[:3, :3] @ rays)                 # the given camera's homogeneous point: d A + B
+    B = np.broadcast_to(K_src @ rel[:3, 3:], A.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = m_h[:2] / m_h[2]
+        p = (z * A[:2] + B[:2]) / (z * A[2] + B[2])
+        # the image line is straight, its direction A_xy B_z - A_z B_xy (the same for every d)
+        dirn = A[:2] * B[2] - A[2] * B[:2]
+        dirn = dirn / np.linalg.norm(dirn, axis=0)
+        f = p + ((m - p) * dirn).sum(0) * dirn       # foot of the true match on the given line
+        # f (d A_z + B_z) = d A_xy + B_xy, read along the line's direction
+        d = ((B[:2] - f * B[2]) * dirn).sum(0) / ((f * A[2] - A[:2]) * dirn).sum(0)
+    ok = (z > 0) & np.isfinite(d) & (d > 0) & (m_h[2] > 0)
+    return np.where(ok, d, 0.0).reshape(H, W).astype(np.float32)
+
+
 def make_batch(samples: list[dict], device) -> dict:
     """Stack pairs (dicts of numpy arrays) into tensors on device."""
     def t(key, dtype=torch.float32):
@@ -105,7 +134,8 @@ def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
     matched at the pixel scale of the full image (training at the evaluation resolution for the
     cost of the window).
     pose_noise_px: the source camera handed to the network is off by up to this many pixels
-    (`perturb_camera`); the depth, and so the labels, and the visibility stay the true geometry's.
+    (`perturb_camera`); the visibility stays the true geometry's and "depth" (the labels) becomes
+    `match_depth`, where the true match lies along the given camera's line.
     """
     n = len(views)
     r = 0 if ref_index is None else ref_index
@@ -121,7 +151,14 @@ def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
     lo, hi = (float(d.min()), float(d.max())) if d.size else (1.0, 2.0)
     # a random constant start inside a widened depth range, as the paper trains
     d0 = float(np.exp(rng.uniform(np.log(lo * 0.7), np.log(hi * 1.4))))
-    T_src = perturb_camera(vs.cam_from_world, vs.K, pose_noise_px, rng) if pose_noise_px > 0 else vs.cam_from_world
+    T_src = vs.cam_from_world
+    if pose_noise_px > 0:
+        # the labels follow the match, not the true depth: where the true point appears, read
+        # along the line the network is given (an along-line error cannot be seen, so labelling the
+        # true depth would be noise of up to pose_noise_px pixels at every level)
+        T_src = perturb_camera(vs.cam_from_world, vs.K, pose_noise_px, rng)
+        depth = match_depth(depth, K, vr.cam_from_world, vs.K, vs.cam_from_world, T_src)
+        vis = vis & (depth > 0)
     return dict(ref_image=np.ascontiguousarray(image), src_image=vs.image, K_ref=K, K_src=vs.K,
                 T_ref=vr.cam_from_world, T_src=T_src, depth=np.ascontiguousarray(depth, np.float32),
                 visible=vis, depth0=d0)

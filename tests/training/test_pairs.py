@@ -81,11 +81,47 @@ def test_pose_noise_turns_the_source_about_its_centre(scene):
     assert np.allclose(R @ R.T, np.eye(3)) and np.allclose(-R.T @ t, -R0.T @ t0)   # same centre
     angle = np.arccos(np.clip((np.trace(R @ R0.T) - 1) / 2, -1, 1))
     assert 0 < angle * v1.K[0, 0] <= 4.0 + 1e-9                                     # at most 4 px
-    # the network gets the turned camera; labels and visibility stay the true geometry's
+    # the network gets the turned camera, the labels follow the true match along its line, the
+    # visibility stays the true geometry's (less where the match has no depth in front)
+    from training.pairs import match_depth
     a = sample_pair(scene.views, np.random.default_rng(7), pose_noise_px=3.0)
     b = sample_pair(scene.views, np.random.default_rng(7))
-    assert not np.allclose(a["T_src"], b["T_src"]) and np.array_equal(a["visible"], b["visible"])
-    assert np.array_equal(a["depth"], b["depth"]) and a["depth0"] == b["depth0"]
+    assert not np.allclose(a["T_src"], b["T_src"]) and a["depth0"] == b["depth0"]
+    assert not (a["visible"] & ~b["visible"]).any() and a["visible"].mean() > 0.8 * b["visible"].mean()
+    vr = scene.views[0]
+    s = next(v for v in scene.views if np.array_equal(v.image, a["src_image"]))
+    assert np.array_equal(a["depth"], match_depth(b["depth"], vr.K, vr.cam_from_world, s.K, s.cam_from_world,
+                                                  a["T_src"]))
+
+
+def _project(K, T, K_ref, T_ref, depth):
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    rays = np.linalg.inv(K_ref) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    rel = T @ np.linalg.inv(T_ref)
+    q = K @ (rel[:3, :3] @ (rays * depth.ravel()) + rel[:3, 3:])
+    return q[:2] / q[2]
+
+
+def test_match_depth_is_where_the_true_match_lies_along_the_given_line(scene):
+    from training.pairs import match_depth, turn_camera
+    vr, vs = scene.views[0], scene.views[1]
+    same = match_depth(vr.depth, vr.K, vr.cam_from_world, vs.K, vs.cam_from_world, vs.cam_from_world)
+    m = vr.depth > 0
+    assert np.allclose(same[m], vr.depth[m], rtol=1e-5)
+    T = turn_camera(vs.cam_from_world, vs.K, np.array([0.3, 1.0, 0.2]), 2.0)
+    d = match_depth(vr.depth, vr.K, vr.cam_from_world, vs.K, vs.cam_from_world, T)
+    ok = (d > 0).ravel() & m.ravel()
+    assert ok.mean() > 0.8 * m.mean()
+    true_match = _project(vs.K, vs.cam_from_world, vr.K, vr.cam_from_world, vr.depth)[:, ok]
+    at = _project(vs.K, T, vr.K, vr.cam_from_world, d)[:, ok]
+    near = _project(vs.K, T, vr.K, vr.cam_from_world, d * 1.001)[:, ok]
+    gap, line = true_match - at, near - at
+    cos = np.abs((gap * line).sum(0)) / (np.linalg.norm(gap, axis=0) * np.linalg.norm(line, axis=0) + 1e-12)
+    # the match is reached across the line, never along it; and no nearer than the true depth's point
+    assert np.percentile(cos, 99) < 1e-3
+    at_true = _project(vs.K, T, vr.K, vr.cam_from_world, vr.depth)[:, ok]
+    assert (np.linalg.norm(gap, axis=0) <= np.linalg.norm(true_match - at_true, axis=0) + 1e-6).all()
 
 
 def test_turn_camera_moves_the_image_by_the_asked_pixels(scene):
