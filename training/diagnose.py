@@ -98,22 +98,33 @@ def _lines(ref, src, d0, cam_from_world_src=None):
 
 def camera_error_curve(net, scenes, num_sources: int, pixels, opts, max_size: int = 0, seed: int = 0) -> dict:
     """Per-source share within 2 % when the source camera handed to the search is turned by each
-    of `pixels` (`pairs.turn_camera`, one random axis per pair and error); the truth is unchanged."""
+    of `pixels` (`pairs.turn_camera`, one random axis per pair and error): against the true depth,
+    and against `pairs.match_depth` (where the true match lies along the turned camera's line: what
+    a perfect matcher reports, so the second figure is the network's own tolerance)."""
     import torch
     from dels_blender.core.estimate import estimate_depth
-    from training.pairs import turn_camera
+    from training.pairs import match_depth, turn_camera
     rng = np.random.default_rng(seed)
-    ca2: dict[float, list] = {float(p): [] for p in pixels}
+    ca2 = {float(p): [] for p in pixels}
+    ca2_match = {float(p): [] for p in pixels}
+
+    def share(d, truth):
+        V = truth > 0
+        rel = np.where((d > 0) & V, np.abs(d - truth) / np.maximum(truth, 1e-12), np.inf)
+        return float((rel[V] < 0.02).mean()) if V.any() else float("nan")
     with torch.no_grad():
         for fr, fs, ref, src, d0, gt in _pairs(net, scenes, num_sources, max_size):
-            V = gt > 0
             for px in ca2:
-                T = turn_camera(src.cam_from_world, src.K, rng.normal(size=3), px) if px else None
+                T = turn_camera(src.cam_from_world, src.K, rng.normal(size=3), px) if px else src.cam_from_world
                 res, _ = estimate_depth(net, fr, fs, _lines(ref, src, d0, T), opts)
                 d = res.depth[0].double().numpy()
-                rel = np.where((d > 0) & V, np.abs(d - gt) / np.maximum(gt, 1e-12), np.inf)
-                ca2[px].append(float((rel[V] < 0.02).mean()) if V.any() else float("nan"))
-    return {"ca<2% per source at camera error (px)": {f"{k:g}": round(float(np.nanmean(v)), 4) for k, v in ca2.items()},
+                ca2[px].append(share(d, gt))
+                ca2_match[px].append(share(d, match_depth(gt, ref.K, ref.cam_from_world, src.K,
+                                                          src.cam_from_world, T)))
+    def table(c):
+        return {f"{k:g}": round(float(np.nanmean(v)), 4) for k, v in c.items()}
+    return {"ca<2% per source at camera error (px)": table(ca2),
+            "ca<2% of the match per source at camera error (px)": table(ca2_match),
             "pairs": len(next(iter(ca2.values())))}
 
 

@@ -1,4 +1,5 @@
 """The level diagnosis routes each level to the network or the oracle as asked."""
+import pytest
 import torch
 
 from dels_blender.core.config import SearchOptions
@@ -50,3 +51,7 @@ def test_camera_error_costs_the_network_pixels():
     base = diagnose(net, validation_scenes(1, 160, 128), 1, SearchOptions())["ca<2% per source"]["network"]
     assert ca["0"] == base
     assert ca["8"] < 0.5 * ca["0"]
+    # against the match the true camera changes nothing; the turned one is judged where its line
+    # puts the true match
+    match = rep["ca<2% of the match per source at camera error (px)"]
+    assert match["0"] == pytest.approx(ca["0"], abs=1e-3) and 0.0 <= match["8"] <= 1.0
