@@ -26,6 +26,13 @@ RUNS = {"network": (), "oracle@2": (2,), "oracle@1": (1,), "oracle@0": (0,), "or
         "oracle": (2, 1, 0)}
 
 
+def share_within_2pct(depth: np.ndarray, gt: np.ndarray) -> float:
+    """Share of the ground-truth pixels whose estimate is within 2 % (a missing one fails)."""
+    V = gt > 0
+    rel = np.where((depth > 0) & V, np.abs(depth - gt) / np.maximum(gt, 1e-12), np.inf)
+    return float((rel[V] < 0.02).mean()) if V.any() else float("nan")
+
+
 def level_truths(depth: np.ndarray):
     """Ground-truth depth at levels 0, 1, 2 as [1, H, W] float64 tensors: the same as training's
     (`pairs.level_depths`: a coarse pixel is unknown, 0, across depth edges)."""
@@ -42,15 +49,12 @@ def diagnose_pair(net, ref_feats, src_feats, lines, gt: np.ndarray, opts) -> dic
     gts = level_truths(gt)
     oracle = oracle_classifier(gts, opts.k)
     network = network_classifier(net, ref_feats, src_feats)
-    V = gt > 0
     out = {"ca2": {}, "levels": {}}
     for name, oracle_levels in RUNS.items():
         def classify(level, L, E, delta, ol=oracle_levels):
             return oracle(level, L, E, delta) if level in ol else network(level, L, E, delta)
         res = dels_search(classify, lines, opts, record=(name == "network"))
-        d = res.depth[0].double().numpy()
-        rel = np.where((d > 0) & V, np.abs(d - gt) / np.maximum(gt, 1e-12), np.inf)
-        out["ca2"][name] = float((rel[V] < 0.02).mean()) if V.any() else float("nan")
+        out["ca2"][name] = share_within_2pct(res.depth[0].double().numpy(), gt)
         if name != "network":
             continue
         it: dict[int, int] = {}
@@ -108,19 +112,16 @@ def camera_error_curve(net, scenes, num_sources: int, pixels, opts, max_size: in
     ca2 = {float(p): [] for p in pixels}
     ca2_match = {float(p): [] for p in pixels}
 
-    def share(d, truth):
-        V = truth > 0
-        rel = np.where((d > 0) & V, np.abs(d - truth) / np.maximum(truth, 1e-12), np.inf)
-        return float((rel[V] < 0.02).mean()) if V.any() else float("nan")
     with torch.no_grad():
         for fr, fs, ref, src, d0, gt in _pairs(net, scenes, num_sources, max_size):
             for px in ca2:
                 T = turn_camera(src.cam_from_world, src.K, rng.normal(size=3), px) if px else src.cam_from_world
                 res, _ = estimate_depth(net, fr, fs, _lines(ref, src, d0, T), opts)
                 d = res.depth[0].double().numpy()
-                ca2[px].append(share(d, gt))
-                ca2_match[px].append(share(d, match_depth(gt, ref.K, ref.cam_from_world, src.K,
-                                                          src.cam_from_world, T)))
+                ca2[px].append(share_within_2pct(d, gt))
+                ca2_match[px].append(share_within_2pct(d, match_depth(gt, ref.K, ref.cam_from_world, src.K,
+                                                                      src.cam_from_world, T)))
+
     def table(c):
         return {f"{k:g}": round(float(np.nanmean(v)), 4) for k, v in c.items()}
     return {"ca<2% per source at camera error (px)": table(ca2),

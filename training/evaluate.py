@@ -135,23 +135,33 @@ def preview_strip(vr, gt: np.ndarray) -> np.ndarray:
                            colorize_confidence(vr.confidence)], 1)
 
 
-def filtered_scores(views, gts: dict, beta: float) -> dict:
+def filtered_scores(views, gts: dict, beta: float, gt_points=None) -> dict:
     """PEERS.md's depth figures and F-scores of ViewResults whose depth is kept where the fused
-    confidence is at least beta (exactly the pipeline's β filter, applied afterwards)."""
-    per_view, est_pts, gt_pts = [], [], []
+    confidence is at least beta (exactly the pipeline's β filter, applied afterwards).
+    gt_points: the ground truth's world points (`gt_world_points`), when already computed."""
+    per_view, est_pts = [], []
     for vr in views:
         gt_r = gt_at(gts[vr.name], vr.depth.shape)
         depth = np.where(vr.confidence >= beta, vr.depth, 0).astype(vr.depth.dtype)
         per_view.append(depth_metrics(depth, gt_r))
         est_pts.append(backproject_world(depth, vr.K, vr.cam_from_world, (depth > 0) & (gt_r > 0)))
-        gt_pts.append(backproject_world(gt_r, vr.K, vr.cam_from_world, gt_r > 0))
     out = summarize(per_view)
     med = float(np.median(np.concatenate([g[g > 0] for g in gts.values()])))
-    E, G = np.concatenate(est_pts), np.concatenate(gt_pts)
+    E = np.concatenate(est_pts)
+    G = gt_world_points(views, gts) if gt_points is None else gt_points
     for pct in (1, 2):
         f, p, r = fscore(E, G, med * pct / 100)
         out[f"F@{pct}%"], out[f"P@{pct}%"], out[f"R@{pct}%"] = f, p, r
     return out
+
+
+def gt_world_points(views, gts: dict) -> np.ndarray:
+    """The ground truth of the ViewResults' references as world points (at their resolution)."""
+    pts = []
+    for vr in views:
+        gt_r = gt_at(gts[vr.name], vr.depth.shape)
+        pts.append(backproject_world(gt_r, vr.K, vr.cam_from_world, gt_r > 0))
+    return np.concatenate(pts)
 
 
 def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=()) -> dict:
@@ -166,7 +176,8 @@ def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=()) -
     t = time.time()
     res = reconstruct(scene, run_cfg, keep_candidates=True, model=model)
     secs = time.time() - t
-    out = filtered_scores(res.views, gts, beta)
+    G = gt_world_points(res.views, gts)
+    out = filtered_scores(res.views, gts, beta, G)
     per_src = []
     for vr in res.views:
         gt_r = gt_at(gts[vr.name], vr.depth.shape)
@@ -177,7 +188,7 @@ def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=()) -
             write_png(os.path.join(previews, f"{vr.stem}_depth.png"), preview_strip(shown, gt_r))
     out.update({f"src_{k}": v for k, v in summarize(per_src).items()})
     if betas:
-        out["by_beta"] = {f"{b:g}": filtered_scores(res.views, gts, b) for b in sorted(set(betas))}
+        out["by_beta"] = {f"{b:g}": filtered_scores(res.views, gts, b, G) for b in sorted(set(betas))}
     out["s/map"] = secs / max(len(res.views), 1)
     out["peak_rss_gb"] = res.summary["peak_rss_gb"]
     out["views"] = len(res.views)

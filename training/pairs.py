@@ -23,13 +23,17 @@ def level_depths(depth: torch.Tensor) -> list[torch.Tensor]:
     return out
 
 
+def pixel_rays(K: np.ndarray, H: int, W: int) -> np.ndarray:
+    """[3, H*W] camera rays (z = 1) through the pixel centres (u + 0.5, v + 0.5), row-major."""
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    return np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+
+
 def visibility(depth_ref: np.ndarray, K_ref: np.ndarray, T_ref: np.ndarray,
                depth_src: np.ndarray, K_src: np.ndarray, T_src: np.ndarray, tol: float = 0.01) -> np.ndarray:
     """[H, W] bool: the reference pixel's true point lands inside the source and is not occluded."""
     H, W = depth_ref.shape
-    v, u = np.mgrid[0:H, 0:W] + 0.5
-    rays = np.linalg.inv(K_ref) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
-    P = rays * depth_ref.ravel()
+    P = pixel_rays(K_ref, H, W) * depth_ref.ravel()
     rel = T_src @ np.linalg.inv(T_ref)
     Q = rel[:3, :3] @ P + rel[:3, 3:]
     z = Q[2]
@@ -53,9 +57,8 @@ def match_depth(depth_ref: np.ndarray, K_ref: np.ndarray, T_ref: np.ndarray, K_s
     be seen in the images; the across-line part is what the network must tolerate). 0 where the
     true depth is 0 or the answer is not in front of the reference."""
     H, W = depth_ref.shape
-    v, u = np.mgrid[0:H, 0:W] + 0.5
     z = depth_ref.ravel().astype(np.float64)
-    rays = np.linalg.inv(K_ref) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    rays = pixel_rays(K_ref, H, W)
     Tinv = np.linalg.inv(T_ref)
     m_h = K_src @ ((T_true @ Tinv)[:3, :3] @ (rays * z) + (T_true @ Tinv)[:3, 3:])
     rel = T_given @ Tinv

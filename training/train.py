@@ -234,8 +234,9 @@ def main(argv=None):
                     help="comma list: scenes are rendered at these multiples of width x height in turn and "
                          "the references cropped to width x height (sources stay whole)")
     ap.add_argument("--pose-noise", type=float, default=0.0, metavar="PX",
-                    help="turn each source camera by up to PX pixels' worth (labels stay the true "
-                         "geometry's): tolerance of calibration error; 0 = exact cameras")
+                    help="turn each source camera by up to PX pixels' worth (labels follow the true match "
+                         "along the turned camera's line, pairs.match_depth): tolerance of calibration "
+                         "error; 0 = exact cameras")
     ap.add_argument("--pool", type=int, default=64)
     ap.add_argument("--refresh-every", type=int, default=3, help="steps between two new scenes in the pool")
     ap.add_argument("--device", default="auto")
