@@ -41,9 +41,10 @@ def depth_metrics(est: np.ndarray, gt: np.ndarray) -> dict:
 
 def epipolar_error(depth_est, depth_gt, K_ref, T_ref, K_src, T_src) -> np.ndarray:
     """|p(d_est) - p(d_gt)| in source pixels, inf where either is missing or behind the source."""
+    from training.pairs import pixel_rays
+
     H, W = depth_gt.shape
-    v, u = np.mgrid[0:H, 0:W] + 0.5
-    rays = np.linalg.inv(K_ref) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    rays = pixel_rays(K_ref, H, W)
     rel = T_src @ np.linalg.inv(T_ref)
 
     def proj(d):
@@ -69,10 +70,10 @@ def auc(score: np.ndarray, label: np.ndarray) -> float:
 
 
 def backproject_world(depth, K, T, mask):
+    from training.pairs import pixel_rays
+
     H, W = depth.shape
-    v, u = np.mgrid[0:H, 0:W] + 0.5
-    pix = np.stack([u[mask], v[mask], np.ones(mask.sum())])
-    P = (np.linalg.inv(K) @ pix) * depth[mask]
+    P = pixel_rays(K, H, W)[:, mask.ravel()] * depth[mask]
     return ((P - T[:3, 3:]).T @ T[:3, :3]).astype(np.float64)  # R^T (p - t)
 
 
