@@ -99,7 +99,9 @@ def per_source_metrics(vr, gt) -> list[dict]:
         V = gt > 0
         lab = err[V] < GAMMA
         out.append({"epi<1px": float((err[V] < 1).mean()), "epi<3px": float((err[V] < 3).mean()),
-                    "auc": auc(c["confidence"][V], lab), "gamma_share": float(lab.mean())})
+                    "auc": auc(c["confidence"][V], lab), "gamma_share": float(lab.mean()),
+                    # a calibrated C-Net's mean confidence equals gamma_share (the β filter assumes it)
+                    "conf_mean": float(c["confidence"][V].mean())})
     return out
 
 

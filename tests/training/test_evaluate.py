@@ -46,3 +46,27 @@ def test_cli_writes_the_sweep(tmp_path, sample):
              "--device", "cpu", "--betas", "0,0.2", "--json", str(out)])
     rep = json.loads(out.read_text())["synth_room"]
     assert set(rep["by_beta"]) == {"0", "0.2"} and 0 < rep["compl"] <= rep["by_beta"]["0"]["compl"]
+
+
+def test_per_source_calibration_figures():
+    """conf_mean sits beside gamma_share: a C-Net that is 1 exactly where the error is below γ has
+    the same mean as the share below γ, and an AUC of 1."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    H, W = 24, 32
+    K = np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
+    T_src = np.eye(4)
+    T_src[0, 3] = -0.2                                    # a sideways baseline
+    gt = np.full((H, W), 2.0)
+    est = gt.copy()
+    est[:, :W // 4] *= 1.5                                # a quarter 1 px off (disparity 3 -> 2)
+    good = np.ones((H, W), bool)
+    good[:, :W // 4] = False
+    vr = SimpleNamespace(K=K, cam_from_world=np.eye(4), candidates=[
+        {"depth": est, "K": K, "cam_from_world": T_src, "confidence": good.astype(np.float32)}])
+    (row,) = ev.per_source_metrics(vr, gt)
+    assert row["gamma_share"] == pytest.approx(0.75)
+    assert row["conf_mean"] == pytest.approx(row["gamma_share"])
+    assert row["auc"] == pytest.approx(1.0)
