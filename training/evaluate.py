@@ -252,12 +252,14 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
                               "weights", "sample_metrics.json")
 
 
-def evaluate_sample(weights=None, model=None, betas=()) -> dict:
-    """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px)."""
-    from dels_blender.core.config import DelsConfig, FusionOptions
+def evaluate_sample(weights=None, model=None, betas=(), search=None) -> dict:
+    """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px);
+    `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it."""
+    from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
-                     device="cpu", weights=weights, refs=list(gts), fusion=FusionOptions(fuse_all=False))
+                     device="cpu", weights=weights, refs=list(gts), search=search or SearchOptions(),
+                     fusion=FusionOptions(fuse_all=False))
     return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
 
@@ -312,8 +314,9 @@ def main(argv=None):
             report[os.path.basename(os.path.normpath(args.scene))] = evaluate_scene(
                 scene, gts, cfg, previews=args.previews, model=model, betas=betas)
     if args.sample:
-        report["sample"] = evaluate_sample(model=model, betas=betas)
-        if not args.weights:
+        report["sample"] = evaluate_sample(model=model, betas=betas, search=search)
+        # the shipped claim is written only for the shipped weights under the paper's search
+        if not args.weights and search == SearchOptions():
             keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
             with open(SAMPLE_METRICS, "w") as f:

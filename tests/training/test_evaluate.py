@@ -70,3 +70,24 @@ def test_per_source_calibration_figures():
     assert row["gamma_share"] == pytest.approx(0.75)
     assert row["conf_mean"] == pytest.approx(row["gamma_share"])
     assert row["auc"] == pytest.approx(1.0)
+
+
+def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
+    """--sample --iterations reaches the search, and only the paper's search may rewrite the
+    shipped claim (sample_metrics.json); the scoring itself is replaced here, the plumbing is real."""
+    from dels_blender.core.config import ITERATION_PRESETS
+
+    seen = []
+
+    def fake_sample(model=None, betas=(), search=None, weights=None):
+        seen.append(search.iterations)
+        return {"ca<2%": 0.5}
+
+    claim = tmp_path / "sample_metrics.json"
+    claim.write_text("{}")
+    monkeypatch.setattr(ev, "evaluate_sample", fake_sample)
+    monkeypatch.setattr(ev, "SAMPLE_METRICS", str(claim))
+    ev.main(["--sample", "--iterations", "fast"])
+    assert seen == [ITERATION_PRESETS["fast"]] and claim.read_text() == "{}"
+    ev.main(["--sample"])
+    assert seen[-1] == ITERATION_PRESETS["paper"] and json.loads(claim.read_text())["metrics"] == {"ca<2%": 0.5}
