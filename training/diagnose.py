@@ -27,10 +27,9 @@ RUNS = {"network": (), "oracle@2": (2,), "oracle@1": (1,), "oracle@0": (0,), "or
 
 
 def share_within_2pct(depth: np.ndarray, gt: np.ndarray) -> float:
-    """Share of the ground-truth pixels whose estimate is within 2 % (a missing one fails)."""
-    V = gt > 0
-    rel = np.where((depth > 0) & V, np.abs(depth - gt) / np.maximum(gt, 1e-12), np.inf)
-    return float((rel[V] < 0.02).mean()) if V.any() else float("nan")
+    """evaluate's ca<2 % (a missing estimate fails); NaN without ground truth, so means skip it."""
+    from training.evaluate import depth_metrics
+    return depth_metrics(depth, gt)["ca<2%"] if (gt > 0).any() else float("nan")
 
 
 def level_truths(depth: np.ndarray):

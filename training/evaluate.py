@@ -138,10 +138,10 @@ def preview_strip(vr, gt: np.ndarray) -> np.ndarray:
                            colorize_confidence(vr.confidence)], 1)
 
 
-def filtered_scores(views, gts: dict, beta: float, gt_points=None) -> dict:
+def filtered_scores(views, gts: dict, beta: float, gt_points: np.ndarray) -> dict:
     """PEERS.md's depth figures and F-scores of ViewResults whose depth is kept where the fused
     confidence is at least beta (exactly the pipeline's β filter, applied afterwards).
-    gt_points: the ground truth's world points (`gt_world_points`), when already computed."""
+    gt_points: the ground truth's world points (`gt_world_points`), the same for every β."""
     per_view, est_pts = [], []
     for vr in views:
         gt_r = gt_at(gts[vr.name], vr.depth.shape)
@@ -151,9 +151,8 @@ def filtered_scores(views, gts: dict, beta: float, gt_points=None) -> dict:
     out = summarize(per_view)
     med = float(np.median(np.concatenate([g[g > 0] for g in gts.values()])))
     E = np.concatenate(est_pts)
-    G = gt_world_points(views, gts) if gt_points is None else gt_points
     for pct in (1, 2):
-        f, p, r = fscore(E, G, med * pct / 100)
+        f, p, r = fscore(E, gt_points, med * pct / 100)
         out[f"F@{pct}%"], out[f"P@{pct}%"], out[f"R@{pct}%"] = f, p, r
     return out
 
