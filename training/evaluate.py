@@ -98,7 +98,11 @@ def per_source_metrics(vr, gt) -> list[dict]:
         err = epipolar_error(c["depth"], gt, vr.K, vr.cam_from_world, c["K"], c["cam_from_world"])
         V = gt > 0
         lab = err[V] < GAMMA
+        # how far a 2 % depth change moves the match: what the ca<2% share asks of the matching
+        shift = epipolar_error(gt * 1.02, gt, vr.K, vr.cam_from_world, c["K"], c["cam_from_world"])[V]
+        shift = shift[np.isfinite(shift)]
         out.append({"epi<1px": float((err[V] < 1).mean()), "epi<3px": float((err[V] < 3).mean()),
+                    "px_per_2%": float(np.median(shift)) if shift.size else float("nan"),
                     "auc": auc(c["confidence"][V], lab), "gamma_share": float(lab.mean()),
                     # a calibrated C-Net's mean confidence equals gamma_share (the β filter assumes it)
                     "conf_mean": float(c["confidence"][V].mean())})
@@ -301,6 +305,10 @@ def main(argv=None):
             rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas))
         report["validation"] = summarize(rows)
         report["validation"]["scenes"] = len(rows)
+        # where the split is won and lost: each scene's headline figures, in the split's order
+        report["validation"]["per_scene"] = [
+            {k: round(r[k], 4) for k in ("ca<2%", "ca<5%", "compl", "F@1%", "src_epi<1px", "src_px_per_2%")}
+            for r in rows]
     if args.scene:
         scene, gts = load_folder(args.scene)
         refs = args.refs.split(",") if args.refs else default_references(scene)

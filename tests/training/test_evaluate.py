@@ -70,6 +70,17 @@ def test_per_source_calibration_figures():
     assert row["gamma_share"] == pytest.approx(0.75)
     assert row["conf_mean"] == pytest.approx(row["gamma_share"])
     assert row["auc"] == pytest.approx(1.0)
+    # disparity f b / z = 3 px; 2 % deeper moves the match by 3 - 3 / 1.02 px
+    assert row["px_per_2%"] == pytest.approx(3 - 3 / 1.02, rel=1e-6)
+
+
+def test_val_cli_reports_each_scene(tmp_path):
+    out = tmp_path / "v.json"
+    ev.main(["--val", "2", "--val-size", "160x128", "--num-sources", "1", "--device", "cpu", "--json", str(out)])
+    rep = json.loads(out.read_text())["validation"]
+    assert rep["scenes"] == 2 and len(rep["per_scene"]) == 2
+    assert rep["ca<2%"] == pytest.approx(sum(r["ca<2%"] for r in rep["per_scene"]) / 2, abs=1e-4)
+    assert all(r["src_px_per_2%"] > 0 for r in rep["per_scene"])
 
 
 def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
