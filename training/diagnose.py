@@ -153,7 +153,7 @@ def diagnose(net, scenes, num_sources: int, opts, max_size: int = 0) -> dict:
 def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     import torch
-    from dels_blender.core.config import SearchOptions
+    from dels_blender.core.config import SearchOptions, parse_iterations
     from dels_blender.core.weights_io import load_weights
     from training.evaluate import default_references, emit_report, load_folder, validation_scenes
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -167,8 +167,10 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--camera-error", metavar="PX,...",
                     help="report the network's tolerance of source-camera error of these pixel counts instead")
+    ap.add_argument("--iterations", default="paper", help="search iterations: a preset or I0,I1,I2")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args(argv)
+    search = SearchOptions(iterations=parse_iterations(args.iterations))
     if args.threads:
         torch.set_num_threads(args.threads)
     w, h = (int(x) for x in args.size.split("x"))
@@ -181,9 +183,9 @@ def main(argv=None):
         scenes, max_size = validation_scenes(args.val, w, h), 0
     if args.camera_error:
         pixels = [float(x) for x in args.camera_error.split(",")]
-        report = camera_error_curve(net, scenes, args.sources, pixels, SearchOptions(), max_size)
+        report = camera_error_curve(net, scenes, args.sources, pixels, search, max_size)
     else:
-        report = diagnose(net, scenes, args.sources, SearchOptions(), max_size)
+        report = diagnose(net, scenes, args.sources, search, max_size)
     emit_report(report, args.json)
 
 

@@ -268,7 +268,7 @@ def evaluate_sample(weights=None, model=None, betas=(), search=None) -> dict:
 
 def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from dels_blender.core.config import ITERATION_PRESETS, DelsConfig, FusionOptions, SearchOptions
+    from dels_blender.core.config import ITERATION_PRESETS, DelsConfig, FusionOptions, SearchOptions, parse_iterations
     from dels_blender.core.weights_io import load_weights
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--val", type=int, default=0, help="number of synthetic validation scenes")
@@ -292,8 +292,7 @@ def main(argv=None):
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
     args = ap.parse_args(argv)
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
-    iters = ITERATION_PRESETS.get(args.iterations) or tuple(int(x) for x in args.iterations.split(","))
-    search = SearchOptions(iterations=iters)
+    search = SearchOptions(iterations=parse_iterations(args.iterations))
     model = load_weights(args.weights, "cpu")
     report = {}
     if args.val:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dels_blender.core.config import SearchOptions
+from dels_blender.core.config import SearchOptions, parse_iterations
 from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
 from dels_blender.core.models import DelsNet, ModelConfig
 from dels_blender.core.search import partition_labels
@@ -247,6 +247,9 @@ def main(argv=None):
     ap.add_argument("--weights", default=BUNDLED, help="weights file to resume from and save to")
     ap.add_argument("--state", default=STATE, help="optimiser state file beside the weights")
     ap.add_argument("--log", default=LOG)
+    ap.add_argument("--iterations", default="paper",
+                    help="search iterations I0,I1,I2 (full, half, quarter) or a preset; e.g. 3,2,4 trains level 0 "
+                         "at the paper's ε0 = 0.5 px, which the paper's 2,2,4 never reaches (δ carries over)")
     ap.add_argument("--grow-detail", type=int, default=0, metavar="WIDTH",
                     help="add the level-0 detail branch (architecture v3) to weights that lack it")
     args = ap.parse_args(argv)
@@ -257,7 +260,7 @@ def main(argv=None):
     net, opt_er, opt_c, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state,
                                              args.grow_detail)
     net.train()
-    opts = SearchOptions()
+    opts = SearchOptions(iterations=parse_iterations(args.iterations))
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     scales = tuple(int(x) for x in args.render_scales.split(","))
     pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views,

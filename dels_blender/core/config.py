@@ -22,6 +22,17 @@ ITERATION_PRESETS = {
 }
 
 
+def parse_iterations(text: str) -> tuple[int, int, int]:
+    """A preset name or "I0,I1,I2" (full, half, quarter resolution) -> the iterations per level."""
+    if text in ITERATION_PRESETS:
+        return tuple(ITERATION_PRESETS[text])
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3 or not all(p.isdigit() and int(p) > 0 for p in parts):
+        raise ValueError(f"iterations must be a preset ({', '.join(ITERATION_PRESETS)}) or three positive "
+                         f"integers I0,I1,I2, got '{text}'")
+    return tuple(int(p) for p in parts)
+
+
 @dataclass
 class FusionOptions:
     """Per-view geometry-aware fusion and multi-view point fusion."""

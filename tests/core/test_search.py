@@ -84,3 +84,12 @@ def test_partition_label_and_shift_are_consistent():
     for l in range(12):
         e = partition_shift(torch.full((1, 4, 4), l), delta, 12)
         assert (partition_labels(e, delta, 12) == l).all()
+
+
+def test_iterations_parse_presets_and_triples():
+    from dels_blender.core.config import ITERATION_PRESETS, parse_iterations
+    assert parse_iterations("paper") == ITERATION_PRESETS["paper"]
+    assert parse_iterations("3, 2,4") == (3, 2, 4)
+    for bad in ("3,2", "0,2,4", "a,b,c", "3,2,4,1"):
+        with pytest.raises(ValueError, match="iterations"):
+            parse_iterations(bad)

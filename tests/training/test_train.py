@@ -85,3 +85,20 @@ def test_resume_grows_a_version_2_file(tmp_path):
     assert net.cfg.version == 3 and net.cfg.fpn_detail_width == 16
     train.main(["--steps", "1", "--grow-detail", "16"] + common)   # already grown: resumes as is
     assert load_weights(w).cfg.fpn_detail_width == 16
+
+
+def test_iterations_reach_the_training_search(tmp_path, monkeypatch):
+    """--iterations sets the search the ER-Net is trained under (e.g. a third level-0 iteration)."""
+    seen = []
+    real = train.estimate_depth
+
+    def spy(net, ref, src, lines, opts, **kw):
+        seen.append(opts.iterations)
+        return real(net, ref, src, lines, opts, **kw)
+
+    monkeypatch.setattr(train, "estimate_depth", spy)
+    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
+    train.main(["--fresh", "--steps", "1", "--batch", "1", "--width", "64", "--height", "48", "--views", "2",
+                "--pool", "1", "--render-scales", "1", "--iterations", "3,2,4",
+                "--weights", w, "--state", st, "--log", log])
+    assert seen == [(3, 2, 4)]
