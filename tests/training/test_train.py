@@ -102,3 +102,16 @@ def test_iterations_reach_the_training_search(tmp_path, monkeypatch):
                 "--pool", "1", "--render-scales", "1", "--iterations", "3,2,4",
                 "--weights", w, "--state", st, "--log", log])
     assert seen == [(3, 2, 4)]
+
+
+def test_cnet_only_leaves_the_er_net_untouched(tmp_path):
+    """--cnet-only changes the C-Net and nothing else, BatchNorm running statistics included."""
+    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
+    common = ["--batch", "2", "--width", "64", "--height", "48", "--views", "2", "--pool", "2",
+              "--render-scales", "1", "--weights", w, "--state", st, "--log", log]
+    train.main(["--fresh", "--steps", "1"] + common)
+    a = load_weights(w).state_dict()
+    train.main(["--cnet-only", "--steps", "3"] + common)
+    b = load_weights(w).state_dict()
+    moved = {k for k in a if a[k].dtype.is_floating_point and not torch.equal(a[k], b[k])}
+    assert moved and all(k.startswith("cnet.") for k in moved), sorted(moved)[:5]
