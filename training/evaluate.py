@@ -282,7 +282,7 @@ def main(argv=None):
     ap.add_argument("--beta", type=float, default=FusionOptions.beta)
     ap.add_argument("--betas", default="",
                     help="comma list of further β filters scored from the same run (0 = raw), under by_beta")
-    ap.add_argument("--iterations", default="paper",
+    ap.add_argument("--iterations", default="paper", type=parse_iterations,
                     help="search iterations I0,I1,I2 (full, half, quarter) or a preset name: "
                          + ", ".join(ITERATION_PRESETS))
     ap.add_argument("--depth-hint", type=float)
@@ -292,7 +292,7 @@ def main(argv=None):
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
     args = ap.parse_args(argv)
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
-    search = SearchOptions(iterations=parse_iterations(args.iterations))
+    search = SearchOptions(iterations=args.iterations)
     model = load_weights(args.weights, "cpu")
     report = {}
     if args.val:

@@ -247,7 +247,7 @@ def main(argv=None):
     ap.add_argument("--weights", default=BUNDLED, help="weights file to resume from and save to")
     ap.add_argument("--state", default=STATE, help="optimiser state file beside the weights")
     ap.add_argument("--log", default=LOG)
-    ap.add_argument("--iterations", default="paper",
+    ap.add_argument("--iterations", default="paper", type=parse_iterations,
                     help="search iterations I0,I1,I2 (full, half, quarter) or a preset; e.g. 3,2,4 trains level 0 "
                          "at the paper's ε0 = 0.5 px, which the paper's 2,2,4 never reaches (δ carries over)")
     ap.add_argument("--grow-detail", type=int, default=0, metavar="WIDTH",
@@ -265,7 +265,7 @@ def main(argv=None):
         # statistics, so the shipped features would change under a C-Net-only run)
         net.eval()
         net.cnet.train()
-    opts = SearchOptions(iterations=parse_iterations(args.iterations))
+    opts = SearchOptions(iterations=args.iterations)
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     scales = tuple(int(x) for x in args.render_scales.split(","))
     pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views,

@@ -115,3 +115,10 @@ def test_cnet_only_leaves_the_er_net_untouched(tmp_path):
     b = load_weights(w).state_dict()
     moved = {k for k in a if a[k].dtype.is_floating_point and not torch.equal(a[k], b[k])}
     assert moved and all(k.startswith("cnet.") for k in moved), sorted(moved)[:5]
+
+
+def test_a_bad_iterations_option_is_a_one_line_usage_error(capsys):
+    import pytest
+    with pytest.raises(SystemExit) as e:
+        train.main(["--iterations", "3,2", "--steps", "1"])
+    assert e.value.code == 2 and "--iterations" in capsys.readouterr().err
