@@ -259,12 +259,10 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     net, opt_er, opt_c, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state,
                                              args.grow_detail)
-    net.train()
-    if args.cnet_only:
-        # ER-Net frozen means its BatchNorm statistics too (train mode would move the FPN's running
-        # statistics, so the shipped features would change under a C-Net-only run)
-        net.eval()
-        net.cnet.train()
+    # --cnet-only: the ER-Net frozen means its BatchNorm statistics too (train mode would move the
+    # FPN's running statistics, so the shipped features would change under a C-Net-only run)
+    net.train(not args.cnet_only)
+    net.cnet.train()
     opts = SearchOptions(iterations=args.iterations)
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     scales = tuple(int(x) for x in args.render_scales.split(","))
