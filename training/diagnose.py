@@ -168,9 +168,11 @@ def main(argv=None):
     ap.add_argument("--camera-error", metavar="PX,...",
                     help="report the network's tolerance of source-camera error of these pixel counts instead")
     ap.add_argument("--iterations", default="paper", type=parse_iterations, help="search iterations: a preset or I0,I1,I2")
+    ap.add_argument("--no-subpartition", action="store_true",
+                    help="the last partition's centre as the estimate (the paper's), no refinement inside it")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args(argv)
-    search = SearchOptions(iterations=args.iterations)
+    search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition)
     if args.threads:
         torch.set_num_threads(args.threads)
     w, h = (int(x) for x in args.size.split("x"))

@@ -287,12 +287,14 @@ def main(argv=None):
                          + ", ".join(ITERATION_PRESETS))
     ap.add_argument("--depth-hint", type=float)
     ap.add_argument("--previews", help="folder for image | depth | ground truth | confidence strips")
+    ap.add_argument("--no-subpartition", action="store_true",
+                    help="the last partition's centre as the estimate (the paper's), no refinement inside it")
     ap.add_argument("--json", help="write the metrics here")
     ap.add_argument("--sample", action="store_true",
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
     args = ap.parse_args(argv)
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
-    search = SearchOptions(iterations=args.iterations)
+    search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition)
     model = load_weights(args.weights, "cpu")
     report = {}
     if args.val:

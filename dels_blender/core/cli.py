@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--weights", help="weights file (default: the bundled one)")
     r.add_argument("--depth-hint", type=float, help="initial depth when the model has no sparse points")
     r.add_argument("--iterations", default="paper", choices=sorted(ITERATION_PRESETS))
+    r.add_argument("--no-subpartition", action="store_true",
+                   help="report the last partition's centre (the paper's estimate) instead of refining inside it")
     r.add_argument("--beta", type=float, default=FusionOptions.beta, help="confidence filter")
     r.add_argument("--threads", type=int, default=0, help="CPU threads (0 = torch default)")
     r.add_argument("--no-fuse", action="store_true", help="skip the multi-view fused cloud")
@@ -71,7 +73,8 @@ def run_reconstruct(args) -> int:
                      weights=args.weights, depth_hint=args.depth_hint,
                      refs=[s.strip() for s in args.refs.split(",") if s.strip()] if args.refs else None,
                      threads=args.threads,
-                     search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations]),
+                     search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations],
+                                         subpartition=not args.no_subpartition),
                      fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse))
     progress, close = _progress_bar(args.quiet)
     try:

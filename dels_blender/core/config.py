@@ -7,12 +7,15 @@ from typing import Optional
 
 @dataclass
 class SearchOptions:
-    """DELS search parameters (paper defaults)."""
+    """DELS search parameters (the paper's, and one addition: `subpartition`)."""
 
     k: int = 12                                  # partitions: inner 1..k-2, outer 0 and k-1
     iterations: tuple[int, int, int] = (2, 2, 4)  # I_0, I_1, I_2 (full, half, quarter)
     eps: tuple[float, float, float] = (0.5, 1.0, 2.0)  # ε_0, ε_1, ε_2 in pixels of that level
     delta_init: float = 4.0                      # δ at the coarsest level, pixels of level 2
+    # the final estimate moves from the last chosen partition's centre (the paper's Eq. 5) to the
+    # probability-weighted mean of it and its neighbours: +0.9 ca<2 % on the validation split
+    subpartition: bool = True
 
 
 ITERATION_PRESETS = {

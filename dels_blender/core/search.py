@@ -10,6 +10,9 @@ The search runs levels 2 -> 1 -> 0 (quarter, half, full resolution) with I_j ite
 Between levels E and δ are upsampled (nearest) and doubled, since pixel units double.
 Choice where the paper is open: δ carries over between levels (doubled) instead of being reset,
 so the paper's δ = 4 px at level 2 with ε = 2, 1, 0.5 px gives 4 -> 2 | 4 -> 2 -> 1 | 2 -> 1 -> 0.5.
+Addition (SearchOptions.subpartition, on by default): the final estimate is not the centre of each
+pixel's last chosen partition but the probability-weighted mean of it and its two neighbours; it
+changes only the reported E, never the search, so training is unaffected.
 """
 from __future__ import annotations
 
@@ -44,6 +47,18 @@ def entropy_from_logits(logits: torch.Tensor) -> torch.Tensor:
     """Pixel-wise entropy of the partition probabilities softmax(logits [B, K, H, W]) -> [B, H, W]."""
     logp = torch.log_softmax(logits, 1)
     return -(logp.exp() * logp).sum(1)
+
+
+def subpartition_offset(logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """Where inside the chosen partition the match lies, in partition widths (-0.5..0.5): the
+    probability-weighted mean of the chosen partition and its two neighbours (a local soft-argmax).
+    The network splits its probability between two partitions when the match is near their border."""
+    p = torch.softmax(logits, 1)
+    k = p.shape[1]
+    left = torch.gather(p, 1, (label - 1).clamp(0, k - 1)[:, None])[:, 0]
+    mid = torch.gather(p, 1, label[:, None])[:, 0]
+    right = torch.gather(p, 1, (label + 1).clamp(0, k - 1)[:, None])[:, 0]
+    return ((right - left) / (left + mid + right)).clamp(-0.5, 0.5)
 
 
 @dataclass
@@ -110,6 +125,7 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
         ent_level = torch.zeros_like(L.d0)
         n_it = opts.iterations[j]
         level_outer = torch.zeros_like(L.valid)
+        sub = torch.zeros_like(L.d0)  # sub-partition offset of each pixel's last decision at this level
         for i in range(n_it):
             if cancel is not None and cancel():
                 raise Cancelled()
@@ -126,6 +142,8 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
                 stop = active & inner & (delta <= eps * (1 + 1e-6))
                 level_outer = torch.where(active, ~inner, level_outer)
                 delta_last = torch.where(active, delta, delta_last)
+                if opts.subpartition:
+                    sub = torch.where(active & inner, subpartition_offset(lg, label) * delta, sub)
                 delta = torch.where(active & inner, (delta * 0.5).clamp_min(eps), delta)
                 active = active & ~stop
             if on_iteration is not None:
@@ -134,6 +152,8 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
         last_outer = level_outer
     L = lines[levels[-1]]
     with torch.no_grad():
+        if opts.subpartition:
+            E = torch.where(last_outer, E, L.clamp_residual(E + sub))
         depth = L.residual_to_depth(E)
         # ΔD of the final partition: the width it was chosen at, not the halved next one
         ddepth = L.depth_interval(E, delta_last)

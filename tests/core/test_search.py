@@ -93,3 +93,47 @@ def test_iterations_parse_presets_and_triples():
     for bad in ("3,2", "0,2,4", "a,b,c", "3,2,4,1"):
         with pytest.raises(ValueError, match="iterations"):
             parse_iterations(bad)
+
+
+def test_subpartition_offset_reads_the_split_between_neighbours():
+    from dels_blender.core.search import subpartition_offset
+    k = 12
+    p = torch.full((1, k, 1, 3), 1e-6)
+    p[0, 5, 0, 0] = 1.0                      # sure of partition 5: its centre
+    p[0, 5, 0, 1], p[0, 6, 0, 1] = 0.5, 0.5  # split with the right neighbour: their border
+    p[0, 4, 0, 2], p[0, 5, 0, 2] = 0.25, 0.75  # leaning left
+    off = subpartition_offset(p.log(), torch.tensor([[[5, 5, 5]]]))
+    assert off[0, 0].tolist() == pytest.approx([0.0, 0.5, -0.25], abs=1e-4)
+
+
+def soft_oracle(gts, k, sigma=0.5):
+    """An oracle whose probabilities fall off with the distance of each inner partition's centre
+    from the truth (in partition widths), as a well-calibrated network's would."""
+    from dels_blender.core.search import partition_shift
+
+    def classify(level, L, E, delta):
+        E_gt = L.depth_to_residual(gts[level].clamp_min(1e-12))
+        lab = torch.arange(k, dtype=E.dtype).view(1, k, 1, 1)
+        centre = partition_shift(lab, delta.unsqueeze(1), k)
+        d = (E_gt - E).unsqueeze(1)
+        logits = -0.5 * ((centre - d) / (sigma * delta.unsqueeze(1))) ** 2
+        hard = oracle_classifier(gts, k)(level, L, E, delta)
+        outer = (hard.argmax(1) == 0) | (hard.argmax(1) == k - 1)
+        return torch.where(outer.unsqueeze(1), hard, logits)
+    return classify
+
+
+def test_subpartition_refinement_lands_inside_the_last_partition():
+    """With probabilities that say where inside the partition the match lies, the refined estimate
+    is closer to the truth than the partition centre the paper reports."""
+    Ks, gts, rel = plane_setup(5.0, 35.0, 0.2)
+    lines = [epipolar_lines(Ks[j], Ks[j], rel, H >> j, W >> j, torch.tensor([2.0])) for j in range(3)]
+    errs = {}
+    for sp in (False, True):
+        res = dels_search(soft_oracle(gts, 12), lines, SearchOptions(subpartition=sp))
+        E_gt = lines[0].depth_to_residual(gts[0])
+        m = (gts[0] > 0) & res.valid
+        errs[sp] = float((res.E - E_gt).abs()[m].mean())
+    # the centre is off by a quarter of the final 1-px partition on average
+    assert errs[False] == pytest.approx(0.25, abs=0.05)
+    assert errs[True] < 0.5 * errs[False], errs
