@@ -67,6 +67,19 @@ def test_refs_option_limits_the_references(scene_dir, weights, tmp_path):
     assert os.listdir(os.path.join(out, "depth")) == [os.path.splitext(names[1])[0] + ".npy"]
 
 
+def test_no_subpartition_reports_the_paper_estimate(scene_dir, weights, tmp_path):
+    """--no-subpartition reaches the search (the summary records the configuration the job ran)."""
+    names = sorted(os.listdir(os.path.join(scene_dir, "images")))
+    search = {}
+    for flag in ((), ("--no-subpartition",)):
+        out = str(tmp_path / f"out{len(flag)}")
+        r = cli("--colmap", os.path.join(scene_dir, "sparse"), "--images", os.path.join(scene_dir, "images"),
+                "--out", out, "--refs", names[0], "--num-sources", "1", "--weights", weights, "--no-fuse", *flag)
+        assert r.returncode == 0, r.stderr
+        search[flag] = json.load(open(os.path.join(out, "summary.json")))["config"]["search"]
+    assert search[()]["subpartition"] is True and search[("--no-subpartition",)]["subpartition"] is False
+
+
 def _bad(r, text):
     assert r.returncode != 0
     lines = [l for l in r.stderr.strip().splitlines() if l.startswith("error:")]
