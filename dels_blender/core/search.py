@@ -125,7 +125,9 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
         ent_level = torch.zeros_like(L.d0)
         n_it = opts.iterations[j]
         level_outer = torch.zeros_like(L.valid)
-        sub = torch.zeros_like(L.d0)  # sub-partition offset of each pixel's last decision at this level
+        # sub-partition offset of each pixel's last decision, needed at the last level only
+        refine = opts.subpartition and n_level == len(levels) - 1
+        sub = torch.zeros_like(L.d0)
         for i in range(n_it):
             if cancel is not None and cancel():
                 raise Cancelled()
@@ -142,7 +144,7 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
                 stop = active & inner & (delta <= eps * (1 + 1e-6))
                 level_outer = torch.where(active, ~inner, level_outer)
                 delta_last = torch.where(active, delta, delta_last)
-                if opts.subpartition:
+                if refine:
                     sub = torch.where(active & inner, subpartition_offset(lg, label) * delta, sub)
                 delta = torch.where(active & inner, (delta * 0.5).clamp_min(eps), delta)
                 active = active & ~stop
