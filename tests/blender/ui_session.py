@@ -72,7 +72,9 @@ def session():
         yield 0.05
         assert time.time() - t < 300
     assert "DELS Reconstruction" in bpy.data.collections, [c.name for c in bpy.data.collections]
-    assert len(set(seen)) > 2, f"progress did not move: {sorted(set(seen))[:5]}"
+    # at least one value between start and end: a loaded host may give the modal timer only a few
+    # ticks during the run, so the number of distinct values seen is not a property of the add-on
+    assert any(0.0 < f < 1.0 for f in seen), f"progress did not move: {sorted(set(seen))[:5]}"
     results.append(("modal reconstruct finishes with progress", True, f"{time.time() - t:.1f} s"))
     shot = os.environ.get("DELS_UI_SCREENSHOT")
     if shot:
