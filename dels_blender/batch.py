@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] [--threads N]
+        [--no-subpartition] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
 
@@ -39,6 +39,8 @@ def _parser():
     p.add_argument("--max-size", type=int, default=None)
     p.add_argument("--sources", type=int, default=None)
     p.add_argument("--iterations", default=None, help="iteration preset (paper, fast, thorough)")
+    p.add_argument("--no-subpartition", action="store_true",
+                   help="report the last partition's centre (the paper's estimate) instead of refining inside it")
     p.add_argument("--beta", type=float, default=None)
     p.add_argument("--no-fuse", action="store_true", help="skip the fused multi-view cloud")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
@@ -118,6 +120,8 @@ def run(argv) -> None:
         s.iterations = args.iterations
     if args.beta is not None:
         s.beta = args.beta
+    if args.no_subpartition:
+        s.subpartition = False
     prefs = bpy.context.preferences.addons[addon].preferences
     if args.device is not None:
         s.device = args.device

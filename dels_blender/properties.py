@@ -23,6 +23,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Iterations", items=_PRESET_ITEMS,
         default="paper" if "paper" in ITERATION_PRESETS else _PRESET_ITEMS[0][0],
         description="How many DELS search iterations run at each pyramid level")
+    subpartition: BoolProperty(
+        name="Sub-pixel Refinement", default=True,
+        description="Refine each depth inside the last search partition (probability-weighted); "
+                    "off: the partition's centre, the paper's estimate")
     beta: FloatProperty(
         name="Confidence Filter (β)", default=0.1, min=0.0, max=1.0,
         description="Depth with a confidence below this is dropped")
@@ -65,7 +69,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             weights=weights,
             refs=list(refs) if refs is not None else None,
             threads=prefs.threads if prefs is not None else 0,
-            search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations])),
+            search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
+                                 subpartition=self.subpartition),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all),
         )
 

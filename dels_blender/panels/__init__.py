@@ -47,6 +47,7 @@ class VIEW3D_PT_dels_reconstruct(_DelsPanel, bpy.types.Panel):
         col.prop(s, "num_sources")
         col.prop(s, "max_size")
         col.prop(s, "iterations")
+        col.prop(s, "subpartition")
         col.prop(s, "beta")
         col.prop(s, "output")
         if s.output in {"MESH", "BOTH"}:
