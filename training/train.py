@@ -24,6 +24,7 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
 import time
 
@@ -272,56 +273,92 @@ def main(argv=None):
     t_start = time.time()
     done = 0
     hist: list[dict] = []
-    while True:
-        if args.minutes and time.time() - t_start > args.minutes * 60:
-            break
-        if args.steps and done >= args.steps:
-            break
-        if not args.minutes and not args.steps:
-            break
-        t0 = time.time()
-        step = state["step"]
-        levels = stage_levels(step) if not args.cnet_only else LEVELS
-        train_er = not args.cnet_only
-        train_c = levels[-1] == 0
-        batch = make_batch(pool.pairs(args.batch, rng), device)
-        loss, m = train_step(net, batch, opts, levels, train_er, train_c)
-        opt_er.zero_grad(set_to_none=True)
-        opt_c.zero_grad(set_to_none=True)
-        if loss.requires_grad:
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+    with _StopRequest() as stop:
+        while True:
+            if stop.requested:
+                print(f"stopping on {stop.requested} after step {state['step']}", flush=True)
+                break
+            if args.minutes and time.time() - t_start > args.minutes * 60:
+                break
+            if args.steps and done >= args.steps:
+                break
+            if not args.minutes and not args.steps:
+                break
+            t0 = time.time()
+            step = state["step"]
+            levels = stage_levels(step) if not args.cnet_only else LEVELS
+            train_er = not args.cnet_only
+            train_c = levels[-1] == 0
+            batch = make_batch(pool.pairs(args.batch, rng), device)
+            loss, m = train_step(net, batch, opts, levels, train_er, train_c)
+            opt_er.zero_grad(set_to_none=True)
+            opt_c.zero_grad(set_to_none=True)
+            if loss.requires_grad:
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+                if train_er:
+                    opt_er.step()
+                if train_c:
+                    opt_c.step()
+            if done % args.refresh_every == 0:
+                pool.refresh(1, rng)
+            state["next_seed"] = pool.next_seed
             if train_er:
-                opt_er.step()
+                state["step"] += 1
             if train_c:
-                opt_c.step()
-        if done % args.refresh_every == 0:
-            pool.refresh(1, rng)
-        state["next_seed"] = pool.next_seed
-        if train_er:
-            state["step"] += 1
-        if train_c:
-            state["cnet_step"] += 1
-        state["samples"] += args.batch
-        dt = time.time() - t0
-        state["seconds"] += dt
-        done += 1
-        m.update(step=state["step"], cnet_step=state["cnet_step"], levels=list(levels), sec=round(dt, 2))
-        hist.append(m)
-        if done % 10 == 0:
-            keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%"]
-            avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
-                   if any(k in h for h in hist[-10:])}
-            line = dict(step=state["step"], cnet_step=state["cnet_step"], levels=list(levels),
-                        sec_per_step=round(float(np.mean([h["sec"] for h in hist[-10:]])), 2),
-                        hours=round(state["seconds"] / 3600, 3), **avg)
-            print(json.dumps(line), flush=True)
-            with open(args.log, "a") as f:
-                f.write(json.dumps(line) + "\n")
-        if done % args.save_every == 0:
-            save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
+                state["cnet_step"] += 1
+            state["samples"] += args.batch
+            dt = time.time() - t0
+            state["seconds"] += dt
+            done += 1
+            m.update(step=state["step"], cnet_step=state["cnet_step"], levels=list(levels), sec=round(dt, 2))
+            hist.append(m)
+            if done % 10 == 0:
+                keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%"]
+                avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
+                       if any(k in h for h in hist[-10:])}
+                line = dict(step=state["step"], cnet_step=state["cnet_step"], levels=list(levels),
+                            sec_per_step=round(float(np.mean([h["sec"] for h in hist[-10:]])), 2),
+                            hours=round(state["seconds"] / 3600, 3), **avg)
+                print(json.dumps(line), flush=True)
+                with open(args.log, "a") as f:
+                    f.write(json.dumps(line) + "\n")
+            if done % args.save_every == 0:
+                save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
     save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
     print(f"saved step {state['step']} ({state['seconds'] / 3600:.2f} h of training in all)")
+
+
+class _StopRequest:
+    """SIGINT / SIGTERM while training: finish the current step, save, exit (a second SIGINT
+    interrupts at once). Stopping a run by hand then loses no steps and leaves weights and
+    optimiser state of the same step."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.requested = ""
+        self._previous = {}
+        try:
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        except ValueError:  # not the main thread: signals cannot be caught here
+            self.restore()
+
+    def _handle(self, signum, _frame):
+        self.requested = signal.Signals(signum).name
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *_exc):
+        self.restore()
+
+    def restore(self):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
 
 
 def _info(state: dict, device) -> dict:

@@ -122,3 +122,26 @@ def test_a_bad_iterations_option_is_a_one_line_usage_error(capsys):
     with pytest.raises(SystemExit) as e:
         train.main(["--iterations", "3,2", "--steps", "1"])
     assert e.value.code == 2 and "--iterations" in capsys.readouterr().err
+
+
+def test_a_stop_signal_finishes_the_step_and_saves(tmp_path, monkeypatch):
+    """SIGTERM mid-run (how a run is stopped by hand): the step in flight completes, weights and
+    optimiser state of that step are saved, main returns, and the caller's handler is back."""
+    import signal
+    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
+    real_step, calls = train.train_step, []
+
+    def step_then_signal(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)   # arrives while step 2 runs
+        return real_step(*a, **k)
+
+    monkeypatch.setattr(train, "train_step", step_then_signal)
+    before = signal.getsignal(signal.SIGTERM)
+    train.main(["--fresh", "--steps", "1000", "--batch", "1", "--width", "64", "--height", "48", "--views", "2",
+                "--pool", "2", "--weights", w, "--state", st, "--log", log, "--save-every", "1000"])
+    assert len(calls) == 2
+    assert weights_info(w)["er_steps"] == 2
+    assert torch.load(st, weights_only=True)["step"] == 2
+    assert signal.getsignal(signal.SIGTERM) is before
