@@ -60,7 +60,18 @@ def session():
     with bpy.context.temp_override(**view3d()):
         bpy.ops.ed.undo_push(message="setup")   # script-run operators made no undo step of their own
 
-    # 1. a full interactive run
+    # 1. a full interactive run. Every progress report the worker queues is recorded (the class
+    # attribute is wrapped, so the bound method the thread takes at start is the recorder): what the
+    # add-on reports does not depend on how often the host schedules the modal timer
+    from dels_blender.operators._job import Job
+    queued = []
+    original = Job.progress
+
+    def recording(job, fraction, message=""):
+        queued.append(float(fraction))
+        original(job, fraction, message)
+
+    Job.progress = recording
     with bpy.context.temp_override(**view3d()):
         res = bpy.ops.dels.reconstruct("INVOKE_DEFAULT")
     assert res == {"RUNNING_MODAL"}, res
@@ -71,10 +82,15 @@ def session():
         seen.append(state()["fraction"])
         yield 0.05
         assert time.time() - t < 300
+    Job.progress = original
     assert "DELS Reconstruction" in bpy.data.collections, [c.name for c in bpy.data.collections]
-    # at least one value between start and end: a loaded host may give the modal timer only a few
-    # ticks during the run, so the number of distinct values seen is not a property of the add-on
+    # the worker: one report per search iteration and one for the fusion, never backwards, ending at 1
+    assert len(set(queued)) > 5, f"too few progress reports: {queued}"
+    assert queued == sorted(queued) and queued[0] == 0.0 and queued[-1] == 1.0, f"progress not 0 -> 1: {queued}"
+    # the panel: at least one value between start and end reached it (a loaded host may give the
+    # modal timer only a few ticks during the run, so more than that is not the add-on's property)
     assert any(0.0 < f < 1.0 for f in seen), f"progress did not move: {sorted(set(seen))[:5]}"
+    assert seen == sorted(seen), f"the panel's progress went backwards: {seen}"
     results.append(("modal reconstruct finishes with progress", True, f"{time.time() - t:.1f} s"))
     shot = os.environ.get("DELS_UI_SCREENSHOT")
     if shot:
