@@ -3,6 +3,8 @@
     python -m training.train --minutes 60            # continue from the committed checkpoint
     python -m training.train --fresh --steps 100     # start over (random weights)
 
+Ctrl-C or SIGTERM ends the step in flight, saves weights and optimiser state of that step, and exits.
+
 As in the paper: ADAM, batch of (reference, random source) pairs with a random constant initial
 depth, cross-entropy of every DELS iteration against the ground-truth partition (Iverson-bracket
 formula), no gradient through the previous iteration, levels trained progressively (2, then 2+1,
