@@ -12,10 +12,12 @@ then all). C-Net: BCE against |p_gt - p| < γ = 0.6 px on the detached entropy m
 beside ER-Net from stage 3 on (its input is detached, so it cannot affect ER-Net), and alone at
 the end (`--cnet-only`), as the paper trains it after ER-Net.
 
-Pixel scale: the references are 160x128 windows of scenes rendered at 1, 2, 4 and 4 times that
-size in turn (`--render-scales`), with their whole sources, so the fine levels learn the pixel
-scale of 640x480 photos at the cost of a 160x128 reference (session 4's default; the shipped weights
-were trained on whole 160x128 views, `--render-scales 1`).
+The defaults are the recipe of the shipped run (since session 8), so `--minutes N` alone continues
+it unchanged: the references are 160x128 windows of scenes rendered at 1, 1, 2 and 4 times that
+size in turn (`--render-scales 1,1,2,4`), with their whole sources, so the fine levels learn the
+pixel scale of 640x480 photos at the cost of a 160x128 reference; each source camera is turned by
+up to 4 px (`--pose-noise 4`, labels follow the true match); and level 0 runs a third iteration
+(`--iterations 3,2,4`) so that it also learns ε = 0.5 px, while inference keeps the paper's 2,2,4.
 
 The shipped weights go to dels_blender/core/weights/dels_mvs.safetensors; the optimiser state and
 step counter to training/checkpoint/train_state.pt beside them (not shipped in the add-on).
@@ -223,20 +225,20 @@ def save_all(net, opt_er, opt_c, state, info: dict, weights: str = BUNDLED, stat
     os.replace(tmp, state_path)
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=0, help="stop after this wall time (0 = use --steps)")
     ap.add_argument("--steps", type=int, default=0, help="steps to run in this call")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=1e-4,
-                    help="the rate of the latest runs (the shipped weights: 5e-4 to step 3400, then 2e-4 to 5074)")
+                    help="the rate of the shipped run since session 4 (MODEL.md lists each session's)")
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=128)
     ap.add_argument("--views", type=int, default=4)
-    ap.add_argument("--render-scales", default="1,2,4,4",
+    ap.add_argument("--render-scales", default="1,1,2,4",
                     help="comma list: scenes are rendered at these multiples of width x height in turn and "
                          "the references cropped to width x height (sources stay whole)")
-    ap.add_argument("--pose-noise", type=float, default=0.0, metavar="PX",
+    ap.add_argument("--pose-noise", type=float, default=4.0, metavar="PX",
                     help="turn each source camera by up to PX pixels' worth (labels follow the true match "
                          "along the turned camera's line, pairs.match_depth): tolerance of calibration "
                          "error; 0 = exact cameras")
@@ -250,12 +252,16 @@ def main(argv=None):
     ap.add_argument("--weights", default=BUNDLED, help="weights file to resume from and save to")
     ap.add_argument("--state", default=STATE, help="optimiser state file beside the weights")
     ap.add_argument("--log", default=LOG)
-    ap.add_argument("--iterations", default="paper", type=parse_iterations,
+    ap.add_argument("--iterations", default="3,2,4", type=parse_iterations,
                     help="search iterations I0,I1,I2 (full, half, quarter) or a preset; e.g. 3,2,4 trains level 0 "
                          "at the paper's ε0 = 0.5 px, which the paper's 2,2,4 never reaches (δ carries over)")
     ap.add_argument("--grow-detail", type=int, default=0, metavar="WIDTH",
                     help="add the level-0 detail branch (architecture v3) to weights that lack it")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
     if args.threads:

@@ -145,3 +145,15 @@ def test_a_stop_signal_finishes_the_step_and_saves(tmp_path, monkeypatch):
     assert weights_info(w)["er_steps"] == 2
     assert torch.load(st, weights_only=True)["step"] == 2
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_the_defaults_are_the_model_cards_resume_recipe():
+    """`python -m training.train --minutes N` alone continues the shipped run as MODEL.md says it
+    was trained: its resume line sets nothing the defaults do not already set."""
+    import re
+    import shlex
+    card = open(os.path.join(os.path.dirname(train.BUNDLED), "MODEL.md")).read()
+    line = re.search(r"^Resume: `python -m training\.train ([^`]*)`", card, re.M).group(1)
+    resume = vars(train.build_parser().parse_args(shlex.split(line)))
+    defaults = vars(train.build_parser().parse_args(["--minutes", str(resume["minutes"])]))
+    assert resume == defaults
