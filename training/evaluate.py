@@ -170,11 +170,13 @@ def gt_world_points(views, gts: dict) -> np.ndarray:
     return np.concatenate(pts)
 
 
-def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=()) -> dict:
+def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=(), gt_subsets=None) -> dict:
     """Run the pipeline on the scene's references (cfg.refs) and score against gts {name: depth}.
 
     betas: further β filters to score from the same run (under "by_beta"; 0 = the raw fused depth,
-    as PEERS.md's "raw"); the headline figures stay those of cfg.fusion.beta."""
+    as PEERS.md's "raw"); the headline figures stay those of cfg.fusion.beta.
+    gt_subsets: {label: {name: depth}}, other ground truths (e.g. without the sky) scored from the
+    same run at the headline β, under their label."""
     import dataclasses
     from dels_blender.core.pipeline import reconstruct
     beta = cfg.fusion.beta
@@ -195,6 +197,8 @@ def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=()) -
     out.update({f"src_{k}": v for k, v in summarize(per_src).items()})
     if betas:
         out["by_beta"] = {f"{b:g}": filtered_scores(res.views, gts, b, G) for b in sorted(set(betas))}
+    for label, sub in (gt_subsets or {}).items():
+        out[label] = filtered_scores(res.views, sub, beta, gt_world_points(res.views, sub))
     out["s/map"] = secs / max(len(res.views), 1)
     out["peak_rss_gb"] = res.summary["peak_rss_gb"]
     out["views"] = len(res.views)
@@ -237,15 +241,22 @@ def load_folder(root: str):
     return scene, gts
 
 
-def validation_scenes(n: int, width: int, height: int, views: int = 5):
-    """The first n scenes of the fixed validation split, as (Scene, {name: depth})."""
+def validation_scenes(n: int, width: int, height: int, views: int = 5, with_sky: bool = False):
+    """The first n scenes of the fixed validation split, as (Scene, {name: depth}), or with_sky as
+    (Scene, {name: depth}, {name: sky mask}) (the far sky dome of outdoor scenes: a real surface
+    in the renders, but one no real depth sensor or scan gives ground truth for)."""
     from dels_blender.core.scene import Scene, View
     from training.synth import VALIDATION_SEEDS, make_scene
     for seed in list(VALIDATION_SEEDS)[:n]:
         sc = make_scene(seed, num_views=views, width=width, height=height)
         vs = [View(v.name, v.K, v.cam_from_world, width, height, image=v.image) for v in sc.views]
         names = [v.name for v in vs]
-        yield Scene(vs, pairs={names[0]: names[1:]}), {names[0]: sc.views[0].depth}
+        scene, gts = Scene(vs, pairs={names[0]: names[1:]}), {names[0]: sc.views[0].depth}
+        if with_sky:
+            r = sc.views[0]
+            yield scene, gts, {names[0]: r.sky if r.sky is not None else np.zeros(r.depth.shape, bool)}
+        else:
+            yield scene, gts
 
 
 SAMPLE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "dels_blender", "samples",
@@ -300,16 +311,21 @@ def main(argv=None):
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
         rows = []
-        for scene, gts in validation_scenes(args.val, w, h):
+        rows, sky_shares = [], []
+        for scene, gts, sky in validation_scenes(args.val, w, h, with_sky=True):
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
                              refs=list(gts), search=search, fusion=FusionOptions(beta=args.beta, fuse_all=False))
-            rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas))
+            no_sky = {n: np.where(sky[n], 0, d).astype(d.dtype) for n, d in gts.items()}
+            rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas, gt_subsets={"without_sky": no_sky}))
+            sky_shares.append(float(np.mean([(sky[n] & (d > 0)).sum() / max((d > 0).sum(), 1) for n, d in gts.items()])))
         report["validation"] = summarize(rows)
         report["validation"]["scenes"] = len(rows)
+        report["validation"]["sky_share"] = float(np.mean(sky_shares))
         # where the split is won and lost: each scene's headline figures, in the split's order
         report["validation"]["per_scene"] = [
-            {k: round(r[k], 4) for k in ("ca<2%", "ca<5%", "compl", "F@1%", "src_epi<1px", "src_px_per_2%")}
-            for r in rows]
+            dict({k: round(r[k], 4) for k in ("ca<2%", "ca<5%", "compl", "F@1%", "src_epi<1px", "src_px_per_2%")},
+                 sky_share=round(sh, 4), **{"ca<2% without sky": round(r["without_sky"]["ca<2%"], 4)})
+            for r, sh in zip(rows, sky_shares)]
     if args.scene:
         scene, gts = load_folder(args.scene)
         refs = args.refs.split(",") if args.refs else default_references(scene)

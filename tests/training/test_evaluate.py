@@ -81,6 +81,27 @@ def test_val_cli_reports_each_scene(tmp_path):
     assert rep["scenes"] == 2 and len(rep["per_scene"]) == 2
     assert rep["ca<2%"] == pytest.approx(sum(r["ca<2%"] for r in rep["per_scene"]) / 2, abs=1e-4)
     assert all(r["src_px_per_2%"] > 0 for r in rep["per_scene"])
+    # the split's first scene is outdoors (a third of it sky), the second has no sky: scored without
+    # the sky, only the first changes
+    (a, b) = rep["per_scene"]
+    assert 0.1 < a["sky_share"] < 0.9 and b["sky_share"] == 0
+    assert b["ca<2% without sky"] == b["ca<2%"] and a["ca<2% without sky"] != a["ca<2%"]
+    assert rep["sky_share"] == pytest.approx((a["sky_share"] + b["sky_share"]) / 2, abs=1e-4)
+    assert rep["without_sky"]["ca<2%"] == pytest.approx((a["ca<2% without sky"] + b["ca<2% without sky"]) / 2, abs=1e-4)
+
+
+def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):
+    """gt_subsets scores the same run against another ground truth exactly as a run scored
+    against it directly (here: the left half of every ground truth removed)."""
+    import numpy as np
+    scene, gts, model = sample
+    half = {n: np.where(np.arange(d.shape[1]) < d.shape[1] // 2, 0, d).astype(d.dtype) for n, d in gts.items()}
+    cfg = _cfg(gts, 0.1)
+    both = ev.evaluate_scene(scene, gts, cfg, model=model, gt_subsets={"right_half": half})
+    direct = ev.evaluate_scene(scene, half, cfg, model=model)
+    for k in FIGURES:
+        assert both["right_half"][k] == pytest.approx(direct[k], abs=1e-6), k
+    assert both["right_half"]["ca<2%"] != both["ca<2%"]
 
 
 def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
