@@ -125,6 +125,16 @@ def emit_report(report: dict, json_path=None) -> None:
             f.write(text)
 
 
+def flat_pixels(image: np.ndarray, window: int = 9, levels: float = 1.5) -> np.ndarray:
+    """Pixels of an RGB uint8 image whose grey values vary by less than `levels` (standard
+    deviation over a window x window neighbourhood): no signal for any matcher beyond the
+    quantisation, so only a prior (smoothness, shape) can place them."""
+    import cv2
+    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    m, m2 = cv2.blur(g, (window, window)), cv2.blur(g * g, (window, window))
+    return np.sqrt(np.maximum(m2 - m * m, 0)) < levels
+
+
 def gt_at(gt: np.ndarray, shape) -> np.ndarray:
     """Ground-truth depth at the processed resolution (nearest: no mixed depths at edges)."""
     if gt.shape == tuple(shape):
@@ -311,21 +321,25 @@ def main(argv=None):
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
         rows = []
-        rows, sky_shares = [], []
+        rows, shares = [], []
         for scene, gts, sky in validation_scenes(args.val, w, h, with_sky=True):
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
                              refs=list(gts), search=search, fusion=FusionOptions(beta=args.beta, fuse_all=False))
-            no_sky = {n: np.where(sky[n], 0, d).astype(d.dtype) for n, d in gts.items()}
-            rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas, gt_subsets={"without_sky": no_sky}))
-            sky_shares.append(float(np.mean([(sky[n] & (d > 0)).sum() / max((d > 0).sum(), 1) for n, d in gts.items()])))
+            flat = {n: flat_pixels(scene.view(n).image) & ~sky[n] for n in gts}
+            subsets = {"without_sky": {n: np.where(sky[n], 0, d).astype(d.dtype) for n, d in gts.items()},
+                       "textured": {n: np.where(sky[n] | flat[n], 0, d).astype(d.dtype) for n, d in gts.items()}}
+            rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas, gt_subsets=subsets))
+            shares.append({k: float(np.mean([(m[n] & (d > 0)).sum() / max((d > 0).sum(), 1) for n, d in gts.items()]))
+                           for k, m in (("sky_share", sky), ("flat_share", flat))})
         report["validation"] = summarize(rows)
         report["validation"]["scenes"] = len(rows)
-        report["validation"]["sky_share"] = float(np.mean(sky_shares))
+        report["validation"].update(summarize(shares))
         # where the split is won and lost: each scene's headline figures, in the split's order
         report["validation"]["per_scene"] = [
             dict({k: round(r[k], 4) for k in ("ca<2%", "ca<5%", "compl", "F@1%", "src_epi<1px", "src_px_per_2%")},
-                 sky_share=round(sh, 4), **{"ca<2% without sky": round(r["without_sky"]["ca<2%"], 4)})
-            for r, sh in zip(rows, sky_shares)]
+                 **{k: round(v, 4) for k, v in sh.items()},
+                 **{f"ca<2% {label.replace('_', ' ')}": round(r[label]["ca<2%"], 4) for label in subsets})
+            for r, sh in zip(rows, shares)]
     if args.scene:
         scene, gts = load_folder(args.scene)
         refs = args.refs.split(",") if args.refs else default_references(scene)

@@ -88,6 +88,21 @@ def test_val_cli_reports_each_scene(tmp_path):
     assert b["ca<2% without sky"] == b["ca<2%"] and a["ca<2% without sky"] != a["ca<2%"]
     assert rep["sky_share"] == pytest.approx((a["sky_share"] + b["sky_share"]) / 2, abs=1e-4)
     assert rep["without_sky"]["ca<2%"] == pytest.approx((a["ca<2% without sky"] + b["ca<2% without sky"]) / 2, abs=1e-4)
+    # textured: the sky and the flat pixels both removed, so it differs from the full ground truth
+    # exactly where there is sky or flat surface
+    for r in (a, b):
+        assert 0 <= r["flat_share"] < 1 and r["sky_share"] + r["flat_share"] <= 1
+        assert (r["ca<2% textured"] == r["ca<2% without sky"]) == (r["flat_share"] == 0)
+    assert "ca<2%" in rep["textured"] and rep["flat_share"] == pytest.approx((a["flat_share"] + b["flat_share"]) / 2, abs=1e-4)
+
+
+def test_flat_pixels_are_those_without_signal():
+    import numpy as np
+    rng = np.random.default_rng(0)
+    img = np.full((40, 60, 3), 120, np.uint8)
+    img[:, 30:] = (rng.random((40, 30, 3)) * 255).astype(np.uint8)   # right half: noise texture
+    flat = ev.flat_pixels(img)
+    assert flat[:, :25].all() and not flat[:, 35:].any()
 
 
 def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):
