@@ -61,32 +61,77 @@ def stage_levels(step: int) -> tuple[int, ...]:
     return lv
 
 
+def _render_scene(seed: int, views: int, width: int, height: int):
+    """One training scene (module level, so that worker processes can run it)."""
+    from . import synth
+    return synth.make_scene(seed, num_views=views, width=width, height=height)
+
+
+def _quiet_worker():
+    # a worker is one of many: one thread each, or they oversubscribe the cores the step needs
+    torch.set_num_threads(1)
+
+
 class ScenePool:
     """A pool of synthetic scenes refreshed a few at a time: generation is cheaper than a step but
-    not free, so each scene is reused for several steps (different sources and start depths)."""
+    not free, so each scene is reused for several steps (different sources and start depths).
+
+    workers > 0 renders scenes in that many processes while the steps run (for a GPU, where a step
+    is much cheaper than a scene): the pool is filled in parallel, and each refresh swaps in the
+    scenes finished since the last one, at most `n` of them, without waiting. Which scene a seed
+    gives is the same either way; when it arrives depends on the machine, so runs with workers
+    are not step-for-step reproducible."""
 
     def __init__(self, size: int, seed0: int, width: int, height: int, views: int,
-                 render_scales: tuple[int, ...] = (1,), pose_noise_px: float = 0.0):
-        from . import synth
-        self.synth = synth
+                 render_scales: tuple[int, ...] = (1,), pose_noise_px: float = 0.0, workers: int = 0):
         self.size, self.width, self.height, self.views = size, width, height, views
         self.render_scales = tuple(render_scales)
         self.pose_noise_px = pose_noise_px
         self.next_seed = seed0
-        self.scenes = [self._make() for _ in range(size)]
+        self.executor, self.pending = None, []
+        if workers > 0:
+            import concurrent.futures
+            import multiprocessing
+            # spawn: the parent holds torch (and maybe CUDA) state that a fork must not copy
+            self.executor = concurrent.futures.ProcessPoolExecutor(
+                workers, mp_context=multiprocessing.get_context("spawn"), initializer=_quiet_worker)
+            first = [self._submit() for _ in range(size)]
+            self.scenes = [f.result() for f in first]
+            self.pending = [self._submit() for _ in range(workers)]
+        else:
+            self.scenes = [self._make() for _ in range(size)]
 
-    def _make(self):
+    def _job(self):
         # scene i is rendered at render_scales[i % len] times the training size, and its references
         # are cropped back to width x height: the fine levels learn the pixel scale they are used at
         f = self.render_scales[self.next_seed % len(self.render_scales)]
-        s = self.synth.make_scene(self.next_seed, num_views=self.views, width=self.width * f,
-                                  height=self.height * f)
+        job = (self.next_seed, self.views, self.width * f, self.height * f)
         self.next_seed += 1
-        return s
+        return job
+
+    def _make(self):
+        return _render_scene(*self._job())
+
+    def _submit(self):
+        return self.executor.submit(_render_scene, *self._job())
 
     def refresh(self, n: int, rng: np.random.Generator):
-        for _ in range(n):
-            self.scenes[int(rng.integers(len(self.scenes)))] = self._make()
+        if self.executor is None:
+            for _ in range(n):
+                self.scenes[int(rng.integers(len(self.scenes)))] = self._make()
+            return
+        done = [f for f in self.pending if f.done()][:n]
+        for f in done:
+            self.pending.remove(f)
+            self.scenes[int(rng.integers(len(self.scenes)))] = f.result()
+            self.pending.append(self._submit())
+
+    def close(self):
+        if self.executor is not None:
+            for f in self.pending:
+                f.cancel()
+            self.executor.shutdown(wait=False, cancel_futures=True)
+            self.executor = None
 
     def pairs(self, n: int, rng: np.random.Generator) -> list[dict]:
         # one batch, one render scale: the whole sources of a batch are stacked
@@ -244,6 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "error; 0 = exact cameras")
     ap.add_argument("--pool", type=int, default=64)
     ap.add_argument("--refresh-every", type=int, default=3, help="steps between two new scenes in the pool")
+    ap.add_argument("--workers", type=int, default=0,
+                    help="processes rendering scenes beside the steps (for a GPU run: a scene costs more than a "
+                         "step there); refresh then swaps in up to --refresh-scenes finished scenes without waiting")
+    ap.add_argument("--refresh-scenes", type=int, default=1, help="new scenes per refresh")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--fresh", action="store_true", help="start from random weights")
@@ -276,7 +325,7 @@ def main(argv=None):
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     scales = tuple(int(x) for x in args.render_scales.split(","))
     pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views,
-                     render_scales=scales, pose_noise_px=args.pose_noise)
+                     render_scales=scales, pose_noise_px=args.pose_noise, workers=args.workers)
     os.makedirs(os.path.dirname(os.path.abspath(args.log)), exist_ok=True)
     t_start = time.time()
     done = 0
@@ -309,7 +358,7 @@ def main(argv=None):
                 if train_c:
                     opt_c.step()
             if done % args.refresh_every == 0:
-                pool.refresh(1, rng)
+                pool.refresh(args.refresh_scenes, rng)
             state["next_seed"] = pool.next_seed
             if train_er:
                 state["step"] += 1
@@ -333,6 +382,7 @@ def main(argv=None):
                     f.write(json.dumps(line) + "\n")
             if done % args.save_every == 0:
                 save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
+    pool.close()
     save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
     print(f"saved step {state['step']} ({state['seconds'] / 3600:.2f} h of training in all)")
 

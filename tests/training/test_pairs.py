@@ -72,6 +72,30 @@ def test_a_batch_comes_from_one_render_scale():
     assert sizes == {32, 64}
 
 
+def test_worker_processes_render_the_same_scenes_and_refresh_without_waiting():
+    """--workers: the pool is filled by other processes with exactly the scenes the seeds give
+    inline, and a refresh swaps in finished scenes (new seeds) without blocking the step."""
+    import time
+    from training.train import ScenePool
+    inline = ScenePool(2, seed0=5, width=32, height=24, views=2)
+    pool = ScenePool(2, seed0=5, width=32, height=24, views=2, workers=1)
+    try:
+        for a, b in zip(inline.scenes, pool.scenes):
+            assert np.array_equal(a.views[0].image, b.views[0].image) and np.array_equal(a.views[1].depth, b.views[1].depth)
+        assert pool.next_seed == 8 and len(pool.pending) == 1        # seeds 5, 6 in the pool, 7 rendering
+        before = [id(sc) for sc in pool.scenes]
+        deadline = time.time() + 60
+        while not pool.pending[0].done() and time.time() < deadline:
+            time.sleep(0.1)
+        pool.refresh(1, np.random.default_rng(0))
+        assert sum(id(sc) not in before for sc in pool.scenes) == 1 and pool.next_seed == 9
+        t = time.time()
+        pool.refresh(1, np.random.default_rng(1))                    # seed 8 is still rendering: no wait
+        assert time.time() - t < 0.5
+    finally:
+        pool.close()
+
+
 def test_pose_noise_turns_the_source_about_its_centre(scene):
     from training.pairs import perturb_camera
     v1 = scene.views[1]

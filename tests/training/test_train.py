@@ -18,7 +18,8 @@ def test_train_resume(tmp_path):
     assert weights_info(w)["er_steps"] == 2
     s = torch.load(st, weights_only=True)
     assert s["step"] == 2 and "opt_er" in s
-    train.main(["--steps", "10"] + common)
+    # resumed with the scenes rendered in a worker process (the GPU recipe's pool)
+    train.main(["--steps", "10", "--workers", "1", "--refresh-every", "1", "--refresh-scenes", "2"] + common)
     b = load_weights(w)
     assert weights_info(w)["er_steps"] == 12
     changed = [k for k, v in a.state_dict().items() if v.dtype.is_floating_point and not torch.equal(v, b.state_dict()[k])]
