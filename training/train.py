@@ -288,7 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "along the turned camera's line, pairs.match_depth): tolerance of calibration "
                          "error; 0 = exact cameras")
     ap.add_argument("--pool", type=int, default=64)
-    ap.add_argument("--refresh-every", type=int, default=3, help="steps between two refreshes of the pool (each brings --refresh-scenes new scenes)")
+    ap.add_argument("--refresh-every", type=int, default=3,
+                    help="steps between two refreshes of the pool (each brings --refresh-scenes new scenes)")
     ap.add_argument("--workers", type=int, default=0,
                     help="processes rendering scenes beside the steps (for a GPU run: a scene costs more than a "
                          "step there); refresh then swaps in up to --refresh-scenes finished scenes without waiting")
