@@ -320,7 +320,6 @@ def main(argv=None):
     report = {}
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
-        rows = []
         rows, shares = [], []
         for scene, gts, sky in validation_scenes(args.val, w, h, with_sky=True):
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
@@ -338,7 +337,7 @@ def main(argv=None):
         report["validation"]["per_scene"] = [
             dict({k: round(r[k], 4) for k in ("ca<2%", "ca<5%", "compl", "F@1%", "src_epi<1px", "src_px_per_2%")},
                  **{k: round(v, 4) for k, v in sh.items()},
-                 **{f"ca<2% {label.replace('_', ' ')}": round(r[label]["ca<2%"], 4) for label in subsets})
+                 **{f"ca<2% {label.replace('_', ' ')}": round(r[label]["ca<2%"], 4) for label in ("without_sky", "textured")})
             for r, sh in zip(rows, shares)]
     if args.scene:
         scene, gts = load_folder(args.scene)
