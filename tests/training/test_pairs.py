@@ -90,7 +90,7 @@ def test_worker_processes_render_the_same_scenes_and_refresh_without_waiting():
         pool.refresh(1, np.random.default_rng(0))
         assert sum(id(sc) not in before for sc in pool.scenes) == 1 and pool.next_seed == 9
         t = time.time()
-        pool.refresh(1, np.random.default_rng(1))                    # seed 8 is still rendering: no wait
+        pool.refresh(1, np.random.default_rng(1))                    # seed 8 done or not: no wait
         assert time.time() - t < 0.5
     finally:
         pool.close()
