@@ -128,10 +128,9 @@ class ScenePool:
 
     def close(self):
         if self.executor is not None:
-            for f in self.pending:
-                f.cancel()
+            # cancel_futures drops the scenes not yet started; the running ones finish unread
             self.executor.shutdown(wait=False, cancel_futures=True)
-            self.executor = None
+            self.executor, self.pending = None, []
 
     def pairs(self, n: int, rng: np.random.Generator) -> list[dict]:
         # one batch, one render scale: the whole sources of a batch are stacked
