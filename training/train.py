@@ -47,6 +47,7 @@ from .pairs import level_depths, make_batch, sample_pair
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "checkpoint", "train_state.pt")
 LOG = os.path.join(HERE, "logs", "train.jsonl")
+SNAPSHOTS = os.path.join(HERE, "checkpoint", "snapshots")
 GAMMA = 0.6  # px, C-Net ground truth
 
 # progressive levels: (first step of the stage, levels searched)
@@ -298,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fresh", action="store_true", help="start from random weights")
     ap.add_argument("--cnet-only", action="store_true", help="freeze ER-Net, train C-Net alone")
     ap.add_argument("--save-every", type=int, default=100)
+    ap.add_argument("--snapshot-every", type=int, default=0, metavar="N",
+                    help="also keep the weights every N steps of this run, as SNAPSHOTS/stepS.safetensors, for "
+                         "training.average (the mean of a run's snapshots, MODEL.md 'Session 14')")
+    ap.add_argument("--snapshots", default=SNAPSHOTS, help="folder for --snapshot-every (not committed)")
     ap.add_argument("--weights", default=BUNDLED, help="weights file to resume from and save to")
     ap.add_argument("--state", default=STATE, help="optimiser state file beside the weights")
     ap.add_argument("--log", default=LOG)
@@ -382,6 +387,9 @@ def main(argv=None):
                     f.write(json.dumps(line) + "\n")
             if done % args.save_every == 0:
                 save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
+            if args.snapshot_every and done % args.snapshot_every == 0:
+                os.makedirs(args.snapshots, exist_ok=True)
+                save_weights(net, os.path.join(args.snapshots, f"step{state['step']}.safetensors"), _info(state, device))
     pool.close()
     save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
     print(f"saved step {state['step']} ({state['seconds'] / 3600:.2f} h of training in all)")
