@@ -35,9 +35,11 @@ BN_SEED_START = VALIDATION_SEED_START - 100_000
 
 
 def average_weights(paths: list[str]) -> tuple[DelsNet, dict]:
-    """The mean network of the files and its info: the last file's, plus the steps averaged."""
+    """The mean network of the files and its info: the latest file's, plus the steps averaged."""
     if not paths:
         raise DelsError("no weights files to average")
+    # the latest last, whatever order a shell glob gave (step10000 sorts before step9000)
+    paths = sorted(paths, key=lambda p: weights_info(p).get("er_steps") or 0)
     last = load_weights(paths[-1])
     total = {k: v.double() for k, v in last.state_dict().items() if v.is_floating_point()}
     for p in paths[:-1]:
@@ -93,7 +95,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="weights file to write")
     ap.add_argument("--bn-batches", type=int, default=0, metavar="N",
                     help="measure the BatchNorm statistics on N training batches (0: the files' mean)")
-    ap.add_argument("weights", nargs="+", help="weights files of one run, the latest last")
+    ap.add_argument("weights", nargs="+", help="weights files of one run (taken in the order of their steps)")
     args = ap.parse_args(argv)
     try:
         net, info = average_weights(args.weights)

@@ -25,7 +25,8 @@ def test_the_mean_of_three_files_loads_and_keeps_the_last_counters(tmp_path):
     files = [tmp_path / f"w{i}.safetensors" for i in range(3)]
     states = [_saved(f, seed=i, steps=100 * (i + 1)) for i, f in enumerate(files)]
     out = tmp_path / "mean.safetensors"
-    assert average.main(["--out", str(out)] + [str(f) for f in files]) == 0
+    # given out of order, as a shell glob may list them: the latest file still decides the counters
+    assert average.main(["--out", str(out)] + [str(f) for f in (files[2], files[0], files[1])]) == 0
     got = load_weights(str(out)).state_dict()
     n_float = 0
     for k, v in got.items():
