@@ -6,7 +6,7 @@ the step where a session happens to stop decides ±2-3 points on the validation 
 (Izmailov et al. 2018, "Averaging weights leads to wider optima and better generalization").
 
 Floating-point tensors are averaged; integer buffers (BatchNorm's batch counters) are taken from
-the last file. The files must share one architecture. The BatchNorm running statistics are either
+the latest file. The files must share one architecture. The BatchNorm running statistics are either
 the mean of the files' (the default) or, with --bn-batches N, measured afresh for the mean network
 on N training batches: a file's statistics are a momentum-0.1 average of its last ~10 batches, so
 they are noisy themselves, and the mean network's activations are not the mean of the files'.

@@ -389,7 +389,8 @@ def main(argv=None):
                 save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
             if args.snapshot_every and done % args.snapshot_every == 0:
                 os.makedirs(args.snapshots, exist_ok=True)
-                save_weights(net, os.path.join(args.snapshots, f"step{state['step']}.safetensors"), _info(state, device))
+                snapshot = os.path.join(args.snapshots, f"step{state['step']}.safetensors")
+                save_weights(net, snapshot, _info(state, device))
     pool.close()
     save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
     print(f"saved step {state['step']} ({state['seconds'] / 3600:.2f} h of training in all)")
