@@ -27,7 +27,7 @@ from dels_blender.core.weights_io import load_weights, save_weights, weights_inf
 
 from .pairs import make_batch
 from .synth import VALIDATION_SEED_START
-from .train import ScenePool
+from .train import ScenePool, batch_features
 
 # scenes for measuring BatchNorm statistics: training scenes (never the validation split) from
 # the top of the training seeds, far from the ~10^4 seeds that training runs have drawn
@@ -38,8 +38,9 @@ def average_weights(paths: list[str]) -> tuple[DelsNet, dict]:
     """The mean network of the files and its info: the latest file's, plus the steps averaged."""
     if not paths:
         raise DelsError("no weights files to average")
+    infos = {p: weights_info(p) for p in paths}
     # the latest last, whatever order a shell glob gave (step10000 sorts before step9000)
-    paths = sorted(paths, key=lambda p: weights_info(p).get("er_steps") or 0)
+    paths = sorted(paths, key=lambda p: infos[p].get("er_steps") or 0)
     last = load_weights(paths[-1])
     total = {k: v.double() for k, v in last.state_dict().items() if v.is_floating_point()}
     for p in paths[:-1]:
@@ -53,8 +54,8 @@ def average_weights(paths: list[str]) -> tuple[DelsNet, dict]:
     for k, v in total.items():
         state[k] = (v / len(paths)).to(state[k].dtype)
     last.load_state_dict(state)
-    info = dict(weights_info(paths[-1]))
-    info["averaged_er_steps"] = [weights_info(p).get("er_steps") for p in paths]
+    info = dict(infos[paths[-1]])
+    info["averaged_er_steps"] = [infos[p].get("er_steps") for p in paths]
     return last, info
 
 
@@ -75,12 +76,7 @@ def recompute_batchnorm(net: DelsNet, batches: int, *, batch: int = 4, width: in
     try:
         with torch.no_grad():
             for i in range(batches):
-                b = make_batch(scenes.pairs(batch, rng), "cpu")
-                if b["src"].shape == b["ref"].shape:  # as train_step: one FPN pass for both
-                    net.fpn(torch.cat([b["ref"], b["src"]], 0))
-                else:
-                    net.fpn(b["ref"])
-                    net.fpn(b["src"])
+                batch_features(net, make_batch(scenes.pairs(batch, rng), "cpu"))
                 if i % 2 == 1:
                     scenes.refresh(1, rng)
     finally:

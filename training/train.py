@@ -166,16 +166,23 @@ def visible_at_levels(visible: torch.Tensor) -> list[torch.Tensor]:
     return [visible, F.avg_pool2d(v, 2)[:, 0] > 0.99, F.avg_pool2d(v, 4)[:, 0] > 0.99]
 
 
+def batch_features(net: DelsNet, batch: dict) -> tuple[ViewFeatures, ViewFeatures]:
+    """The FPN features of a batch's references and sources, as training computes them (its
+    BatchNorm layers see these passes: training.average measures their statistics the same way)."""
+    B = batch["ref"].shape[0]
+    if batch["src"].shape == batch["ref"].shape:  # one FPN pass for both
+        feats = ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0))
+        return (ViewFeatures([[x[:B] for x in p] for p in feats.pyr]),
+                ViewFeatures([[x[B:] for x in p] for p in feats.pyr]))
+    # a cropped reference, whole sources
+    return ViewFeatures.compute(net, batch["ref"]), ViewFeatures.compute(net, batch["src"])
+
+
 def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er: bool, train_c: bool):
     """One optimisation step's losses (not yet backpropagated) and metrics."""
     B, _, H, W = batch["ref"].shape
     with torch.set_grad_enabled(train_er):
-        if batch["src"].shape == batch["ref"].shape:  # one FPN pass for both
-            feats = ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0))
-            ref = ViewFeatures([[x[:B] for x in p] for p in feats.pyr])
-            src = ViewFeatures([[x[B:] for x in p] for p in feats.pyr])
-        else:  # a cropped reference, whole sources
-            ref, src = ViewFeatures.compute(net, batch["ref"]), ViewFeatures.compute(net, batch["src"])
+        ref, src = batch_features(net, batch)
     lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W), batch["depth0"], levels)
     gt = level_depths(batch["depth"])
     vis = visible_at_levels(batch["visible"])
