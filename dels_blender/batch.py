@@ -4,7 +4,8 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--no-subpartition] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] [--threads N]
+        [--no-subpartition] [--paper-fusion] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
 
@@ -41,6 +42,9 @@ def _parser():
     p.add_argument("--iterations", default=None, help="iteration preset (paper, fast, thorough)")
     p.add_argument("--no-subpartition", action="store_true",
                    help="report the last partition's centre (the paper's estimate) instead of refining inside it")
+    p.add_argument("--paper-fusion", action="store_true",
+                   help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
+                        "preferring candidates that agree with their neighbourhood")
     p.add_argument("--beta", type=float, default=None)
     p.add_argument("--no-fuse", action="store_true", help="skip the fused multi-view cloud")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
@@ -122,6 +126,8 @@ def run(argv) -> None:
         s.beta = args.beta
     if args.no_subpartition:
         s.subpartition = False
+    if args.paper_fusion:
+        s.coherent_fusion = False
     prefs = bpy.context.preferences.addons[addon].preferences
     if args.device is not None:
         s.device = args.device

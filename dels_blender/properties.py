@@ -27,6 +27,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Sub-pixel Refinement", default=True,
         description="Refine each depth inside the last search partition (probability-weighted); "
                     "off: the partition's centre, the paper's estimate")
+    coherent_fusion: BoolProperty(
+        name="Coherent Fusion", default=True,
+        description="Of each view's per-source depths prefer those that agree with their neighbourhood; "
+                    "off: the finest depth partition alone, the paper's rule")
     beta: FloatProperty(
         name="Confidence Filter (β)", default=0.1, min=0.0, max=1.0,
         description="Depth with a confidence below this is dropped")
@@ -71,7 +75,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             threads=prefs.threads if prefs is not None else 0,
             search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
                                  subpartition=self.subpartition),
-            fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all),
+            fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
+                                 coherent=self.coherent_fusion),
         )
 
 

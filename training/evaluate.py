@@ -276,14 +276,15 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
                               "weights", "sample_metrics.json")
 
 
-def evaluate_sample(weights=None, model=None, betas=(), search=None) -> dict:
+def evaluate_sample(weights=None, model=None, betas=(), search=None, coherent=True) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px);
-    `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it."""
+    `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it,
+    coherent=False the paper's per-view fusion rule."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), search=search or SearchOptions(),
-                     fusion=FusionOptions(fuse_all=False))
+                     fusion=FusionOptions(fuse_all=False, coherent=coherent))
     return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
 
@@ -310,6 +311,8 @@ def main(argv=None):
     ap.add_argument("--previews", help="folder for image | depth | ground truth | confidence strips")
     ap.add_argument("--no-subpartition", action="store_true",
                     help="the last partition's centre as the estimate (the paper's), no refinement inside it")
+    ap.add_argument("--paper-fusion", action="store_true",
+                    help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--json", help="write the metrics here")
     ap.add_argument("--sample", action="store_true",
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
@@ -317,13 +320,14 @@ def main(argv=None):
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
     search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition)
     model = load_weights(args.weights, "cpu")
+    fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion)
     report = {}
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
         rows, shares = [], []
         for scene, gts, sky in validation_scenes(args.val, w, h, with_sky=True):
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
-                             refs=list(gts), search=search, fusion=FusionOptions(beta=args.beta, fuse_all=False))
+                             refs=list(gts), search=search, fusion=fusion)
             flat = {n: flat_pixels(scene.view(n).image) & ~sky[n] for n in gts}
             subsets = {"without_sky": {n: np.where(sky[n], 0, d).astype(d.dtype) for n, d in gts.items()},
                        "textured": {n: np.where(sky[n] | flat[n], 0, d).astype(d.dtype) for n, d in gts.items()}}
@@ -344,16 +348,16 @@ def main(argv=None):
         refs = args.refs.split(",") if args.refs else default_references(scene)
         refs = [r for r in refs if r in gts] if gts else refs
         cfg = DelsConfig(num_sources=args.num_sources, max_size=args.max_size, device=args.device, refs=refs,
-                         depth_hint=args.depth_hint, search=search, fusion=FusionOptions(beta=args.beta, fuse_all=False))
+                         depth_hint=args.depth_hint, search=search, fusion=fusion)
         if args.previews:
             os.makedirs(args.previews, exist_ok=True)
         if gts:
             report[os.path.basename(os.path.normpath(args.scene))] = evaluate_scene(
                 scene, gts, cfg, previews=args.previews, model=model, betas=betas)
     if args.sample:
-        report["sample"] = evaluate_sample(model=model, betas=betas, search=search)
-        # the shipped claim is written only for the shipped weights under the paper's search
-        if not args.weights and search == SearchOptions():
+        report["sample"] = evaluate_sample(model=model, betas=betas, search=search, coherent=fusion.coherent)
+        # the shipped claim is written only for the shipped weights under the default search and fusion
+        if not args.weights and search == SearchOptions() and fusion.coherent == FusionOptions().coherent:
             keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
             with open(SAMPLE_METRICS, "w") as f:

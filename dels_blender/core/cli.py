@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--iterations", default="paper", choices=sorted(ITERATION_PRESETS))
     r.add_argument("--no-subpartition", action="store_true",
                    help="report the last partition's centre (the paper's estimate) instead of refining inside it")
+    r.add_argument("--paper-fusion", action="store_true",
+                   help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
+                        "preferring candidates that agree with their neighbourhood")
     r.add_argument("--beta", type=float, default=FusionOptions.beta, help="confidence filter")
     r.add_argument("--threads", type=int, default=0, help="CPU threads (0 = torch default)")
     r.add_argument("--no-fuse", action="store_true", help="skip the multi-view fused cloud")
@@ -75,7 +78,8 @@ def run_reconstruct(args) -> int:
                      threads=args.threads,
                      search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations],
                                          subpartition=not args.no_subpartition),
-                     fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse))
+                     fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
+                                          coherent=not args.paper_fusion))
     progress, close = _progress_bar(args.quiet)
     try:
         result = reconstruct(scene, cfg, progress=progress)

@@ -42,6 +42,14 @@ class FusionOptions:
 
     omega: float = 0.2            # confidence threshold for the candidate set N_ω
     eta: float = 0.01             # relative depth threshold for averaging candidates
+    # addition: n* in N_ω is the candidate most coherent with its own neighbourhood (fusion.
+    # local_agreement) less coherence_weight · log(ΔD / D), not simply the finest ΔD (the paper's,
+    # coherent=False); chosen on training scenes, see MODEL.md
+    coherent: bool = True
+    coherence_weight: float = 0.8
+    coherence_radius: int = 14    # window (2r+1)² px ...
+    coherence_step: int = 4       # ... sampled every 4 px (8 × 8 samples)
+    coherence_tol: float = 0.03   # |log D - log D_centre| that counts as the same surface
     beta: float = 0.1             # confidence filter for points
     max_reproj_error: float = 1.0  # px, multi-view consistency
     max_depth_error: float = 0.01  # relative, multi-view consistency

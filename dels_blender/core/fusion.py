@@ -12,18 +12,50 @@ from .geometry import backproject
 from .results import PointCloud
 
 
+def local_agreement(depth: torch.Tensor, valid: torch.Tensor, radius: int = 14, tol: float = 0.03,
+                    step: int = 4) -> torch.Tensor:
+    """Per candidate map, the share of the pixels sampled every `step` px in a (2·radius+1)² window
+    whose depth in the same map lies within `tol` (difference of log depths) of the window centre's.
+
+    A wrong match of the ER-Net is mostly a lone jump, a right one agrees with its neighbours on the
+    same surface. depth, valid: [N, H, W] -> [N, H, W] in 0..1 (0 where not valid).
+    """
+    n, H, W = depth.shape
+    r = int(radius)
+    # NaN where not valid (and outside the image): every comparison with it is False
+    ld = torch.log(depth.clamp_min(1e-12)).float()
+    ld = torch.where(valid, ld, torch.full_like(ld, float("nan")))
+    P = F.pad(ld, (r, r, r, r), value=float("nan"))
+    count = torch.zeros_like(ld)
+    offsets = range(0, 2 * r + 1, max(int(step), 1))
+    for dy in offsets:
+        for dx in offsets:
+            count += (P[:, dy:dy + H, dx:dx + W] - ld).abs_() < tol
+    share = count / len(offsets) ** 2
+    return torch.where(valid, share, torch.zeros_like(share)).to(depth.dtype)
+
+
 def fuse_candidates(depth: torch.Tensor, conf: torch.Tensor, delta_depth: torch.Tensor,
-                    valid: torch.Tensor, omega: float = 0.2, eta: float = 0.01):
+                    valid: torch.Tensor, omega: float = 0.2, eta: float = 0.01,
+                    coherence: float = 0.0, radius: int = 14, tol: float = 0.03, step: int = 4):
     """Geometry-aware fusion of N candidates per pixel.
 
     depth, conf, delta_depth: [N, H, W]; valid: [N, H, W] bool.
     1. N_ω = candidates with confidence > ω; n* = argmin ΔD over N_ω (highest confidence if empty);
     2. average all candidates within relative distance η of D^{n*} (mask M^n, Eq. 7-8);
     the confidence is fused with the same mask. Returns depth [H, W], confidence [H, W] (0 = none).
+    coherence > 0 (our addition, FusionOptions.coherent) picks n* in N_ω by the largest
+    local_agreement - coherence · log(ΔD / D) instead: the finest partition still wins among
+    candidates that are equally coherent, a lone outlier no longer wins by a finer ΔD.
     """
     inf = torch.tensor(float("inf"), device=depth.device)
     cand = valid & (conf > omega)
-    score = torch.where(cand, delta_depth, inf)
+    if coherence > 0:
+        rel_dd = (delta_depth / depth.clamp_min(1e-12)).clamp_min(1e-12)
+        score = coherence * torch.log(rel_dd) - local_agreement(depth, valid, radius, tol, step)
+        score = torch.where(cand, score, inf)
+    else:
+        score = torch.where(cand, delta_depth, inf)
     n_fine = score.argmin(0)
     n_conf = torch.where(valid, conf, torch.full_like(conf, -1.0)).argmax(0)
     n_star = torch.where(cand.any(0), n_fine, n_conf)  # [H, W]

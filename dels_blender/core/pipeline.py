@@ -134,8 +134,11 @@ def reconstruct(scene: Scene, config: DelsConfig,
                 cand_c.append(conf[0])
                 cand_dd.append(res.delta_depth[0])
                 cand_v.append(res.valid[0])
+            fo = config.fusion
             fd, fc = fuse_candidates(torch.stack(cand_d), torch.stack(cand_c), torch.stack(cand_dd),
-                                     torch.stack(cand_v), config.fusion.omega, config.fusion.eta)
+                                     torch.stack(cand_v), fo.omega, fo.eta,
+                                     coherence=fo.coherence_weight if fo.coherent else 0.0,
+                                     radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()
             confm = fc.float().cpu().numpy()

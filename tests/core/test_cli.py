@@ -67,17 +67,21 @@ def test_refs_option_limits_the_references(scene_dir, weights, tmp_path):
     assert os.listdir(os.path.join(out, "depth")) == [os.path.splitext(names[1])[0] + ".npy"]
 
 
-def test_no_subpartition_reports_the_paper_estimate(scene_dir, weights, tmp_path):
-    """--no-subpartition reaches the search (the summary records the configuration the job ran)."""
+def test_no_subpartition_and_paper_fusion_reach_the_job(scene_dir, weights, tmp_path):
+    """--no-subpartition reaches the search, --paper-fusion the per-view fusion (the summary records
+    the configuration the job ran)."""
     names = sorted(os.listdir(os.path.join(scene_dir, "images")))
-    search = {}
-    for flag in ((), ("--no-subpartition",)):
-        out = str(tmp_path / f"out{len(flag)}")
+    search, fusion = {}, {}
+    for flag in ((), ("--no-subpartition",), ("--paper-fusion",)):
+        out = str(tmp_path / f"out{'_'.join(flag)}")
         r = cli("--colmap", os.path.join(scene_dir, "sparse"), "--images", os.path.join(scene_dir, "images"),
                 "--out", out, "--refs", names[0], "--num-sources", "1", "--weights", weights, "--no-fuse", *flag)
         assert r.returncode == 0, r.stderr
-        search[flag] = json.load(open(os.path.join(out, "summary.json")))["config"]["search"]
+        cfg = json.load(open(os.path.join(out, "summary.json")))["config"]
+        search[flag], fusion[flag] = cfg["search"], cfg["fusion"]
     assert search[()]["subpartition"] is True and search[("--no-subpartition",)]["subpartition"] is False
+    assert fusion[()]["coherent"] is True and fusion[("--paper-fusion",)]["coherent"] is False
+    assert search[("--paper-fusion",)]["subpartition"] is True
 
 
 def _bad(r, text):

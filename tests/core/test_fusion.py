@@ -3,7 +3,7 @@ import numpy as np
 import torch
 
 from dels_blender.core.config import FusionOptions
-from dels_blender.core.fusion import fuse_candidates, fuse_views, view_points
+from dels_blender.core.fusion import fuse_candidates, fuse_views, local_agreement, view_points
 from .analytic import intrinsics, look_at, plane_depth
 
 
@@ -38,6 +38,77 @@ def test_nothing_valid_gives_no_depth():
     d, c, dd, v = cands((5.0, 0.9, 0.1, False), (4.0, 0.9, 0.1, False))
     D, C = fuse_candidates(d, c, dd, v)
     assert float(D) == 0 and float(C) == 0
+
+
+def test_local_agreement_counts_the_same_surface_in_the_window():
+    depth = torch.full((1, 20, 20), 5.0, dtype=torch.float64)
+    depth[0, 10, 10] = 7.0            # a lone jump
+    depth[0, :, 15:] = 5.05           # a second surface 1 % behind: the same within tol 0.02
+    valid = torch.ones_like(depth, dtype=torch.bool)
+    valid[0, 0, 0] = False
+    a = local_agreement(depth, valid, radius=2, tol=0.02, step=1)
+    assert float(a[0, 5, 5]) == 1.0                      # inside a flat patch
+    assert abs(float(a[0, 10, 10]) - 1 / 25) < 1e-6      # only itself
+    assert abs(float(a[0, 10, 9]) - 24 / 25) < 1e-6      # beside the jump
+    assert abs(float(a[0, 1, 1]) - 15 / 25) < 1e-6       # 9 outside the image (padded), 1 not valid
+    assert float(a[0, 0, 0]) == 0.0
+    # sampling every 2 px sees 9 of the 25
+    a2 = local_agreement(depth, valid, radius=2, tol=0.02, step=2)
+    assert abs(float(a2[0, 10, 10]) - 1 / 9) < 1e-6 and float(a2[0, 5, 5]) == 1.0
+    # a 4 % step is another surface
+    depth[0, :, 15:] = 5.2
+    assert abs(float(local_agreement(depth, valid, radius=2, tol=0.02, step=1)[0, 5, 14]) - 15 / 25) < 1e-6
+
+
+def test_coherent_fusion_drops_a_lone_fine_outlier_the_paper_rule_keeps():
+    H = W = 16
+    good = torch.full((H, W), 4.0, dtype=torch.float64)
+    noisy = good * 1.002
+    noisy[8, 8] = 6.0                 # source 0: a lone wrong match with the finest ΔD there
+    d = torch.stack([noisy, good])
+    c = torch.full_like(d, 0.8)
+    dd = torch.stack([torch.full((H, W), 0.01), torch.full((H, W), 0.04)]).double()
+    v = torch.ones_like(d, dtype=torch.bool)
+    paper, _ = fuse_candidates(d, c, dd, v, omega=0.2, eta=0.01)
+    coherent, conf = fuse_candidates(d, c, dd, v, omega=0.2, eta=0.01, coherence=0.4, radius=3, tol=0.02, step=1)
+    assert float(paper[8, 8]) == 6.0
+    assert float(coherent[8, 8]) == 4.0 and abs(float(conf[8, 8]) - 0.8) < 1e-9
+    # elsewhere both candidates are equally coherent: the finer ΔD still wins and the two are averaged
+    assert torch.allclose(coherent[2, 2], torch.tensor(4.004, dtype=torch.float64))
+    assert torch.equal(coherent[:4], paper[:4])
+    # unconfident candidates stay out of N_ω whatever their coherence
+    c2 = c.clone()
+    c2[1] = 0.1
+    kept, _ = fuse_candidates(d, c2, dd, v, omega=0.2, eta=0.01, coherence=0.4, radius=3, tol=0.02, step=1)
+    assert float(kept[8, 8]) == 6.0
+
+
+def test_pipeline_fuses_each_view_by_its_fusion_options(tmp_path):
+    """The pipeline's per-view depth is fuse_candidates of its own candidates under the job's
+    FusionOptions: coherent by default, the paper's rule with coherent=False."""
+    import dataclasses
+    from dels_blender.core.config import DelsConfig, SearchOptions
+    from dels_blender.core.models import DelsNet
+    from dels_blender.core.pipeline import reconstruct
+    from training.evaluate import validation_scenes
+    scene, gts = next(validation_scenes(1, 96, 72))
+    torch.manual_seed(0)
+    net = DelsNet().eval()
+    base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
+                      search=SearchOptions(iterations=(1, 1, 2)), fusion=FusionOptions(beta=0.0, fuse_all=False))
+    fused = {}
+    for coherent in (True, False):
+        cfg = dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, coherent=coherent))
+        vr = reconstruct(scene, cfg, model=net, keep_candidates=True).views[0]
+        st = lambda k: torch.stack([torch.from_numpy(c[k]) for c in vr.candidates])
+        fo = cfg.fusion
+        D, C = fuse_candidates(st("depth"), st("confidence"), st("delta_depth"), st("depth") > 0, fo.omega, fo.eta,
+                               coherence=fo.coherence_weight if coherent else 0.0,
+                               radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
+        assert np.allclose(vr.depth, D.numpy()) and np.allclose(vr.confidence, C.numpy())
+        fused[coherent] = vr.depth
+    assert FusionOptions().coherent
+    assert not np.array_equal(fused[True], fused[False])    # the two rules differ on random weights
 
 
 def _plane_views(n=3, W=64, H=48):
