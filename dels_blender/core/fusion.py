@@ -12,17 +12,18 @@ from .geometry import backproject
 from .results import PointCloud
 
 
-def local_agreement(depth: torch.Tensor, valid: torch.Tensor, radius: int = 14, tol: float = 0.03,
-                    step: int = 4) -> torch.Tensor:
+def local_agreement(depth: torch.Tensor, valid: torch.Tensor, radius: int = FusionOptions.coherence_radius,
+                    tol: float = FusionOptions.coherence_tol, step: int = FusionOptions.coherence_step) -> torch.Tensor:
     """Per candidate map, the share of the pixels sampled every `step` px in a (2·radius+1)² window
     whose depth in the same map lies within `tol` (difference of log depths) of the window centre's.
 
     A wrong match of the ER-Net is mostly a lone jump, a right one agrees with its neighbours on the
     same surface. depth, valid: [N, H, W] -> [N, H, W] in 0..1 (0 where not valid).
     """
-    n, H, W = depth.shape
+    H, W = depth.shape[-2:]
     r = int(radius)
-    # NaN where not valid (and outside the image): every comparison with it is False
+    # NaN where not valid (and outside the image): every comparison with it is False, so an
+    # invalid centre counts 0
     ld = torch.log(depth.clamp_min(1e-12)).float()
     ld = torch.where(valid, ld, torch.full_like(ld, float("nan")))
     P = F.pad(ld, (r, r, r, r), value=float("nan"))
@@ -31,13 +32,13 @@ def local_agreement(depth: torch.Tensor, valid: torch.Tensor, radius: int = 14, 
     for dy in offsets:
         for dx in offsets:
             count += (P[:, dy:dy + H, dx:dx + W] - ld).abs_() < tol
-    share = count / len(offsets) ** 2
-    return torch.where(valid, share, torch.zeros_like(share)).to(depth.dtype)
+    return (count / len(offsets) ** 2).to(depth.dtype)
 
 
 def fuse_candidates(depth: torch.Tensor, conf: torch.Tensor, delta_depth: torch.Tensor,
                     valid: torch.Tensor, omega: float = 0.2, eta: float = 0.01,
-                    coherence: float = 0.0, radius: int = 14, tol: float = 0.03, step: int = 4):
+                    coherence: float = 0.0, radius: int = FusionOptions.coherence_radius,
+                    tol: float = FusionOptions.coherence_tol, step: int = FusionOptions.coherence_step):
     """Geometry-aware fusion of N candidates per pixel.
 
     depth, conf, delta_depth: [N, H, W]; valid: [N, H, W] bool.
