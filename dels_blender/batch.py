@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--no-subpartition] [--paper-fusion] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--no-subpartition] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
         [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
@@ -45,6 +45,9 @@ def _parser():
     p.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
+    p.add_argument("--refine-cameras", action="store_true",
+                   help="re-estimate the poses against the photos before reconstructing (pycolmap), for "
+                        "cameras from a tracker, a phone or another program")
     p.add_argument("--beta", type=float, default=None)
     p.add_argument("--no-fuse", action="store_true", help="skip the fused multi-view cloud")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
@@ -128,6 +131,8 @@ def run(argv) -> None:
         s.subpartition = False
     if args.paper_fusion:
         s.coherent_fusion = False
+    if args.refine_cameras:
+        s.refine_cameras = True
     prefs = bpy.context.preferences.addons[addon].preferences
     if args.device is not None:
         s.device = args.device

@@ -212,6 +212,8 @@ def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=(), g
     out["s/map"] = secs / max(len(res.views), 1)
     out["peak_rss_gb"] = res.summary["peak_rss_gb"]
     out["views"] = len(res.views)
+    if res.summary.get("camera_refinement"):
+        out["camera_refinement"] = res.summary["camera_refinement"]
     return out
 
 
@@ -313,6 +315,8 @@ def main(argv=None):
                     help="the last partition's centre as the estimate (the paper's), no refinement inside it")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
+    ap.add_argument("--refine-cameras", action="store_true",
+                    help="--scene: refine the scene's cameras against its photos first (the pipeline's option)")
     ap.add_argument("--json", help="write the metrics here")
     ap.add_argument("--sample", action="store_true",
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
@@ -348,7 +352,8 @@ def main(argv=None):
         refs = args.refs.split(",") if args.refs else default_references(scene)
         refs = [r for r in refs if r in gts] if gts else refs
         cfg = DelsConfig(num_sources=args.num_sources, max_size=args.max_size, device=args.device, refs=refs,
-                         depth_hint=args.depth_hint, search=search, fusion=fusion)
+                         depth_hint=args.depth_hint, search=search, fusion=fusion,
+                         refine_cameras=args.refine_cameras)
         if args.previews:
             os.makedirs(args.previews, exist_ok=True)
         if gts:

@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
+    r.add_argument("--refine-cameras", action="store_true",
+                   help="re-estimate the poses against the photos first (pycolmap: SIFT, matching, bundle "
+                        "adjustment; for poses from a tracker, a phone or another program); also writes "
+                        "OUT/refined_cameras/")
     r.add_argument("--beta", type=float, default=FusionOptions.beta, help="confidence filter")
     r.add_argument("--threads", type=int, default=0, help="CPU threads (0 = torch default)")
     r.add_argument("--no-fuse", action="store_true", help="skip the multi-view fused cloud")
@@ -75,7 +79,7 @@ def run_reconstruct(args) -> int:
     cfg = DelsConfig(num_sources=args.num_sources, max_size=args.max_size, device=args.device,
                      weights=args.weights, depth_hint=args.depth_hint,
                      refs=[s.strip() for s in args.refs.split(",") if s.strip()] if args.refs else None,
-                     threads=args.threads,
+                     threads=args.threads, refine_cameras=args.refine_cameras,
                      search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations],
                                          subpartition=not args.no_subpartition),
                      fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
@@ -88,6 +92,9 @@ def run_reconstruct(args) -> int:
     write_result(result, args.out)
     s = result.summary
     peak = f", peak {s['peak_rss_gb']:.2f} GB" if s.get("peak_rss_gb") is not None else ""
+    if s.get("camera_refinement"):
+        from .camera_refinement import RefinementReport
+        print(RefinementReport(**s["camera_refinement"]).line())
     print(f"{len(result.views)} depth maps, {s['fused_points']} fused points, "
           f"{s['seconds_total']:.1f} s{peak} -> {args.out}")
     return 0

@@ -66,6 +66,8 @@ class DelsConfig:
     depth_hint: Optional[float] = None  # initial depth when the model has no sparse points
     refs: Optional[list[str]] = None    # reference image names; None = all
     threads: int = 0              # torch CPU threads (0 = torch default)
+    # re-estimate the poses against the photos first (camera_refinement; needs pycolmap)
+    refine_cameras: bool = False
     search: SearchOptions = field(default_factory=SearchOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
 

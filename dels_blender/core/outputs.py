@@ -82,7 +82,8 @@ def read_ply(path: str) -> PointCloud:
 
 def write_result(result: ReconstructionResult, out_dir: str) -> dict:
     """OUT/depth/<stem>.npy, OUT/confidence/<stem>.npy, OUT/preview/<stem>_{depth,confidence}.png,
-    OUT/fused.ply, OUT/summary.json. Returns the paths written."""
+    OUT/fused.ply, OUT/summary.json, and OUT/refined_cameras/ (a COLMAP text model) when the
+    cameras were refined. Returns the paths written."""
     paths = {}
     for v in result.views:
         p = os.path.join(out_dir, "depth", v.stem + ".npy")
@@ -92,6 +93,9 @@ def write_result(result: ReconstructionResult, out_dir: str) -> dict:
         write_png(os.path.join(out_dir, "preview", v.stem + "_confidence.png"), colorize_confidence(v.confidence))
         paths[v.name] = p
     write_ply(os.path.join(out_dir, "fused.ply"), result.fused)
+    if result.refined_scene is not None:
+        from .io.colmap import write_colmap_text
+        write_colmap_text(result.refined_scene, os.path.join(out_dir, "refined_cameras"))
 
     def w(tmp):
         with open(tmp, "w") as f:

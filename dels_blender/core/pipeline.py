@@ -10,6 +10,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
+from .camera_refinement import refine_cameras
 from .config import DelsConfig
 from .errors import DelsError
 from .estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
@@ -23,6 +24,8 @@ from .view_selection import select_sources
 from .weights_io import load_weights
 
 log = logging.getLogger("dels_blender")
+
+REFINE_SHARE = 0.1  # of the progress bar, for the camera refinement when it runs
 
 
 def resolve_device(name: str) -> torch.device:
@@ -77,6 +80,13 @@ def reconstruct(scene: Scene, config: DelsConfig,
     net = net.to(device).eval()
     opts = config.search
     report = progress or (lambda f, m: None)
+    refinement = None
+    if config.refine_cameras:
+        # the first tenth of the progress bar; the depth search takes the rest
+        outer = report
+        scene, refinement = refine_cameras(scene, progress=lambda f, m: outer(REFINE_SHARE * f, m),
+                                           cancel=cancel, threads=config.threads)
+        report = lambda f, m: outer(REFINE_SHARE + (1 - REFINE_SHARE) * f, m)  # noqa: E731
 
     # which views each reference needs; select first so that all inputs are checked before work
     plan: list[tuple[str, list[str], float]] = []
@@ -171,5 +181,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
         points_per_view={v.name: len(v.points) for v in results},
         fused_points=len(fused) if fused is not None else 0,
         resolution={v.name: [int(v.depth.shape[1]), int(v.depth.shape[0])] for v in results},
+        camera_refinement=refinement.to_dict() if refinement is not None else None,
     )
-    return ReconstructionResult(results, fused if fused is not None else PointCloud.empty(), summary)
+    return ReconstructionResult(results, fused if fused is not None else PointCloud.empty(), summary,
+                                refined_scene=scene if refinement is not None else None)

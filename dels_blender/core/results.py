@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
+
+from .scene import Scene
 
 
 @dataclass
@@ -59,3 +62,5 @@ class ReconstructionResult:
     views: list[ViewResult]
     fused: PointCloud
     summary: dict
+    # the scene with the refined cameras, when DelsConfig.refine_cameras asked for them
+    refined_scene: Optional[Scene] = None

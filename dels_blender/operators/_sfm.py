@@ -2,19 +2,9 @@
 from __future__ import annotations
 
 import os
-import threading
 
+from ..core.colmap_tasks import CancelWatch, one_line, require_pycolmap
 from ..core.errors import Cancelled, DelsError
-
-
-
-def _pycolmap():
-    try:
-        import pycolmap
-    except ImportError:
-        raise DelsError("pycolmap is not installed: Preferences > Add-ons > DELS-MVS > "
-                        "Install dependencies") from None
-    return pycolmap
 
 
 def find_image_dir(sparse_dir: str) -> str | None:
@@ -27,38 +17,10 @@ def find_image_dir(sparse_dir: str) -> str | None:
     return None
 
 
-def one(e: BaseException) -> str:
-    lines = str(e).strip().splitlines()
-    return lines[-1] if lines else type(e).__name__
-
-
-class _watch:
-    """Forward our cancel() callback to a pycolmap CancellationToken while a step runs."""
-
-    def __init__(self, cancel, token):
-        self.cancel, self.token = cancel, token
-        self.stop = threading.Event()
-
-    def __enter__(self):
-        if self.cancel is not None:
-            def run():
-                while not self.stop.wait(0.1):
-                    if self.cancel():
-                        self.token.cancel()
-                        return
-            self.thread = threading.Thread(target=run, daemon=True)
-            self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.stop.set()
-        return False
-
-
 def solve(photo_dir: str, out_dir: str, progress, cancel) -> str:
     """Photos -> SIFT features, exhaustive matching, incremental mapping (pycolmap).
     Returns the folder of the largest model (still distorted; the core's reader undistorts)."""
-    pycolmap = _pycolmap()
+    pycolmap = require_pycolmap()
     exts = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
     photos = [f for f in sorted(os.listdir(photo_dir)) if f.lower().endswith(exts)] \
         if os.path.isdir(photo_dir) else []
@@ -74,7 +36,7 @@ def solve(photo_dir: str, out_dir: str, progress, cancel) -> str:
         if cancel():
             raise Cancelled()
 
-    with _watch(cancel, token):
+    with CancelWatch(cancel, token):
         try:
             progress(0.02, f"Extracting features from {len(photos)} photos")
             pycolmap.extract_features(db, photo_dir, image_names=photos,
@@ -99,7 +61,7 @@ def solve(photo_dir: str, out_dir: str, progress, cancel) -> str:
             raise
         except Exception as e:
             check()
-            raise DelsError(f"Solving cameras failed: {one(e)}") from None
+            raise DelsError(f"Solving cameras failed: {one_line(e)}") from None
         check()
         if not maps:
             raise DelsError("Could not solve cameras: no two photos matched well enough")

@@ -139,4 +139,8 @@ class DELS_OT_reconstruct(JobOperator, bpy.types.Operator):
     def finish(self, context, result):
         coll = build_outputs(context, result, self._options)
         n = sum(len(v.points) for v in result.views)
+        refinement = result.summary.get("camera_refinement")
+        if refinement:
+            from ..core.camera_refinement import RefinementReport
+            self.report({"INFO"}, RefinementReport(**refinement).line())
         self.report({"INFO"}, f"Reconstructed {len(result.views)} views, {n} points into '{coll.name}'")

@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import bpy
+import numpy as np
 
 from . import harness as h
 
@@ -20,6 +21,30 @@ def _ply_vertex_count(path):
 def _fast(weights):
     return ["--max-size", "48", "--sources", "1", "--iterations", "fast", "--device", "cpu",
             "--threads", "1", "--weights", weights]
+
+
+def test_batch_refine_cameras_keeps_the_camera_objects(tmp_path):
+    """--refine-cameras reaches the job through the panel's setting; the refined poses serve the
+    reconstruction, and the scene's camera objects stay as imported."""
+    from dels_blender import batch
+    h.fresh()
+    sample = os.path.join(h.ROOT, "dels_blender", "samples", "synth_room")
+    code = batch.main(["--colmap", os.path.join(sample, "sparse"), "--images", os.path.join(sample, "images"),
+                       "--refs", "view_001.png", "--no-fuse", "--refine-cameras", *_fast(h.random_weights())])
+    assert code == 0
+    summ = h.summary(bpy.data.collections["DELS Reconstruction"])
+    assert summ["config"]["refine_cameras"] is True
+    rep = summ["camera_refinement"]
+    assert len(rep["refined"]) == 6 and rep["reprojection_after_px"] < 1.0
+    # the imported cameras, untouched: a second import of the same model has the same poses
+    poses = {o.name: [list(r) for r in o.matrix_world] for o in bpy.data.objects if o.type == "CAMERA"}
+    h.fresh()
+    assert batch.main(["--colmap", os.path.join(sample, "sparse"), "--images", os.path.join(sample, "images"),
+                       "--refs", "view_001.png", "--no-fuse", *_fast(h.random_weights())]) == 0
+    again = {o.name: [list(r) for r in o.matrix_world] for o in bpy.data.objects if o.type == "CAMERA"}
+    assert poses.keys() == again.keys()
+    for k in poses:
+        np.testing.assert_allclose(poses[k], again[k], atol=1e-6)
 
 
 def test_batch_main_in_process(tmp_path):

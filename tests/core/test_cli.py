@@ -84,6 +84,21 @@ def test_no_subpartition_and_paper_fusion_reach_the_job(scene_dir, weights, tmp_
     assert search[("--paper-fusion",)]["subpartition"] is True
 
 
+def test_refine_cameras_writes_the_refined_model(weights, tmp_path):
+    """--refine-cameras reaches the job: the summary reports it and OUT/refined_cameras/ reads back."""
+    from dels_blender.core.io import read_colmap
+    sample = os.path.join(ROOT, "dels_blender", "samples", "synth_room")
+    out = str(tmp_path / "out")
+    r = cli("--colmap", os.path.join(sample, "sparse"), "--images", os.path.join(sample, "images"),
+            "--out", out, "--refs", "view_001.png", "--num-sources", "1", "--weights", weights, "--no-fuse",
+            "--refine-cameras")
+    assert r.returncode == 0, r.stderr
+    s = json.load(open(os.path.join(out, "summary.json")))
+    assert s["config"]["refine_cameras"] is True and len(s["camera_refinement"]["refined"]) == 6
+    back = read_colmap(os.path.join(out, "refined_cameras"), os.path.join(sample, "images"))
+    assert back.names() == [f"view_{i:03d}.png" for i in range(6)]
+
+
 def _bad(r, text):
     assert r.returncode != 0
     lines = [l for l in r.stderr.strip().splitlines() if l.startswith("error:")]
@@ -120,6 +135,9 @@ def test_bad_inputs_fail_with_one_line_and_keep_earlier_outputs(scene_dir, weigh
     bad_w = tmp_path / "bad.safetensors"
     bad_w.write_bytes(b"not a weights file")
     _bad(cli("--colmap", sparse, "--images", images, "--out", str(out), "--weights", str(bad_w)), "weights")
+    # photos too small and plain for camera refinement to match
+    _bad(cli("--colmap", sparse, "--images", images, "--out", str(out), "--weights", weights, "--refine-cameras"),
+         "camera refinement failed")
     # unknown reference
     _bad(cli("--colmap", sparse, "--images", images, "--out", str(out), "--weights", weights, "--refs", "nope.png"),
          "nope.png")

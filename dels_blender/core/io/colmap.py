@@ -18,6 +18,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..colmap_tasks import one_line
 from ..errors import DelsError
 from ..scene import Scene, View
 
@@ -32,11 +33,6 @@ def _call(obj, name):
     """pycolmap exposes some members as methods in one version and properties in another."""
     v = getattr(obj, name)
     return v() if callable(v) else v
-
-
-def _one_line(e: BaseException) -> str:
-    s = str(e).strip().splitlines()
-    return s[-1].strip() if s else type(e).__name__
 
 
 def _has_model(d: str) -> bool:
@@ -90,7 +86,7 @@ def _load_reconstruction(model_dir: str):
                 if len(toks) >= 2 and not toks[0].startswith("#") and toks[1] not in known:
                     raise DelsError(f"unknown camera model '{toks[1]}' in {cams_txt} line "
                                     f"{lineno}") from None
-    raise DelsError(f"cannot read COLMAP model {model_dir}: {_one_line(err)}") from None
+    raise DelsError(f"cannot read COLMAP model {model_dir}: {one_line(err)}") from None
 
 
 def _registered_images(rec) -> list:
@@ -141,7 +137,7 @@ def _undistort(model_dir: str, image_dir: str, names: list[str],
         pycolmap.undistort_images(out, model_dir, image_dir, image_names=names)
     except Exception as e:
         raise DelsError(f"cannot undistort the COLMAP model {model_dir} into {out}: "
-                        f"{_one_line(e)}") from None
+                        f"{one_line(e)}") from None
     sparse = os.path.join(out, "sparse")
     if not _has_model(sparse):
         raise DelsError(f"undistorting the COLMAP model {model_dir} produced no model in {sparse}")

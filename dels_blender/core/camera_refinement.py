@@ -1,0 +1,403 @@
+"""Refine the given cameras against the photos before depth estimation (an optional step).
+
+DELS-MVS searches along epipolar lines, so a pose that disagrees with the pixels moves the line
+off the true match: on the synthetic split a 4 px camera error halves the share of depths within
+2 % (MODEL.md, Session 4). Poses from a tracker, a phone or another program are often that far off
+(sun3d_room's: 7 px median between its pairs' SIFT matches and where its depth sensor maps them).
+This step re-estimates them from the photos with pycolmap, keeping the given intrinsics:
+
+1. SIFT features of every view, exhaustive matching with geometric verification;
+2. triangulation of the matches with the given poses (tolerant: the poses are off), bundle
+   adjustment of poses and points (Cauchy loss, intrinsics fixed, a weak Gaussian prior holding
+   each camera centre near its given place, which also keeps the solve from diverging),
+   observations that stay far off dropped; then triangulation again with the adjusted poses, so
+   that views the first pass could not use join, and adjustment again;
+3. per group of views linked by shared features, one similarity back to the given cameras: the
+   rotation that restores their mean given orientation, then the scale and shift that best fit
+   their given centres. The centre prior cannot hold the rotation about a line of centres (a
+   sweep), and groups that few features link (two separate sweeps of a room) drift apart, so each
+   group is brought back on its own.
+
+Views with fewer than `min_observations` triangulated features, or in no group of two, keep their
+given pose.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from .colmap_tasks import CancelWatch, QuietColmap, one_line, require_pycolmap
+from .errors import Cancelled, DelsError
+from .scene import Scene
+
+log = logging.getLogger(__name__)
+
+MIN_POINTS = 20           # fewer triangulated points than this: nothing to refine against
+FILTER_PX = (4.0, 2.0, 2.0)  # reprojection error above which observations are dropped, per round
+MIN_TRI_ANGLE = 1.5       # degrees
+PRIOR_SIGMA = 0.05        # of the median point depth: a weak hold on the given camera centres
+MIN_LINK = 10             # shared triangulated features that put two views in one group
+BA_ITERATIONS = 300       # COLMAP's default 100 ends before convergence on 50 views
+SEED = 0                  # RANSAC draws random samples (threads still reorder some work)
+
+
+@dataclass
+class RefinementReport:
+    """What the refinement did; distances in the scene's units, angles in degrees."""
+
+    views: int
+    refined: list[str] = field(default_factory=list)   # views whose pose was re-estimated
+    kept: list[str] = field(default_factory=list)      # views that kept the given pose
+    points: int = 0                                     # triangulated points after the last round
+    groups: int = 0                                     # groups of views linked by shared features
+    reprojection_before_px: float = 0.0                 # mean, with the given poses
+    reprojection_after_px: float = 0.0
+    rotation_change_deg: tuple[float, float] = (0.0, 0.0)   # median, max over refined views
+    centre_change: tuple[float, float] = (0.0, 0.0)         # median, max over refined views
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def line(self) -> str:
+        return (f"cameras refined: {len(self.refined)} of {self.views} views, reprojection "
+                f"{self.reprojection_before_px:.2f} -> {self.reprojection_after_px:.2f} px, median "
+                f"change {self.rotation_change_deg[0]:.2f} deg / {self.centre_change[0]:.3g} units")
+
+
+def _stage_images(scene: Scene, folder: str) -> list[str]:
+    """One file per view under folder (a link to its photo, else the loaded pixels as PNG)."""
+    import cv2
+    names = []
+    for i, v in enumerate(scene.views):
+        src = v.image_path if v.image_path and os.path.isfile(v.image_path) else None
+        ext = os.path.splitext(src)[1].lower() if src else ".png"
+        name = f"{i:05d}{ext}"
+        dst = os.path.join(folder, name)
+        if src:
+            try:
+                os.symlink(os.path.abspath(src), dst)
+            except OSError:  # no symlinks (Windows without the privilege)
+                shutil.copyfile(src, dst)
+        elif v.image is not None:
+            if not cv2.imwrite(dst, cv2.cvtColor(np.ascontiguousarray(v.image), cv2.COLOR_RGB2BGR)):
+                raise DelsError(f"cannot write a copy of image '{v.name}' for camera refinement")
+        else:
+            raise DelsError(f"image '{v.name}' has neither a file nor loaded pixels")
+        names.append(name)
+    return names
+
+
+def _closest_rotation(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _frame_back(given: list[np.ndarray], new: list[np.ndarray]):
+    """Similarity x -> s G x + tau that brings the refined cameras back to the given frame.
+
+    given, new: cam_from_world [4, 4] of the same refined views. G makes the mean orientation the
+    given one (R_new G^T ≈ R_given); s and tau then fit the centres by least squares."""
+    G = _closest_rotation(sum(g[:3, :3].T @ n[:3, :3] for g, n in zip(given, new)))
+    cg = np.array([-g[:3, :3].T @ g[:3, 3] for g in given])
+    cn = np.array([-n[:3, :3].T @ n[:3, 3] for n in new]) @ G.T
+    a, b = cn - cn.mean(0), cg - cg.mean(0)
+    den = float((a * a).sum())
+    s = float((a * b).sum()) / den if den > 1e-12 * max(float((b * b).sum()), 1e-30) else 1.0
+    if not np.isfinite(s) or s <= 0:
+        s = 1.0
+    return s, G, cg.mean(0) - s * cn.mean(0)
+
+
+def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]] = None,
+                   cancel: Optional[Callable[[], bool]] = None, *, max_image_size: int = 1600,
+                   min_observations: int = 30, threads: int = 0
+                   ) -> tuple[Scene, RefinementReport]:
+    """A copy of the scene with poses refined against its photos (intrinsics unchanged), the
+    triangulated features as its sparse points, and what changed.
+
+    Raises DelsError when pycolmap is missing, a view has no pixels, or too few features match
+    across the photos; errors.Cancelled when cancel() turns True (the scene is never modified)."""
+    pycolmap = require_pycolmap()
+    report = progress or (lambda f, m: None)
+    n = len(scene.views)
+    if n < 2:
+        raise DelsError("camera refinement needs at least two views")
+    t0 = time.time()
+    token = pycolmap.CancellationToken()
+    pycolmap.set_random_seed(SEED)
+
+    def check():
+        if cancel is not None and cancel():
+            raise Cancelled()
+
+    work = tempfile.mkdtemp(prefix="dels_refine_")
+    try:
+        with CancelWatch(cancel, token), QuietColmap(pycolmap):
+            img_dir = os.path.join(work, "images")
+            os.makedirs(img_dir)
+            files = _stage_images(scene, img_dir)
+            db_path = os.path.join(work, "database.db")
+            try:
+                report(0.0, f"Refining cameras: features of {n} photos")
+                reader = pycolmap.ImageReaderOptions()
+                reader.camera_model = "PINHOLE"
+                extraction = pycolmap.FeatureExtractionOptions()
+                extraction.max_image_size = int(max_image_size)
+                extraction.num_threads = int(threads) if threads else -1
+                pycolmap.extract_features(db_path, img_dir, image_names=files,
+                                          camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                                          reader_options=reader, extraction_options=extraction,
+                                          cancellation_token=token)
+                check()
+                given, view_of = _given_reconstruction(pycolmap, db_path, scene, files)
+                report(0.35, f"Refining cameras: matching {n * (n - 1) // 2} pairs")
+                pycolmap.match_exhaustive(db_path, cancellation_token=token)
+            except Cancelled:
+                raise
+            except DelsError:
+                raise
+            except Exception as e:
+                check()
+                raise DelsError(f"camera refinement failed: {one_line(e)}") from None
+            check()
+            out = _adjust(pycolmap, given, scene, view_of, db_path, img_dir, work, token, report,
+                          check, min_observations)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    refined_scene, rep = out
+    rep.seconds = round(time.time() - t0, 3)
+    log.info("%s (%.1f s)", rep.line(), rep.seconds)
+    report(1.0, "Refining cameras: done")
+    return refined_scene, rep
+
+
+def _given_reconstruction(pycolmap, db_path: str, scene: Scene, files: list[str]):
+    """Put the given K (scaled to the file's size) into the database's cameras, and build the
+    reconstruction of the given poses under the database's ids, without points.
+    Returns (reconstruction, {image id: view index})."""
+    db = pycolmap.Database.open(db_path)
+    try:
+        by_name = {im.name: im for im in db.read_all_images()}
+        rec = pycolmap.Reconstruction()
+        cams = []
+        for v, f in zip(scene.views, files):
+            if f not in by_name:
+                raise DelsError(f"camera refinement could not read image '{v.name}'")
+            cam = db.read_camera(by_name[f].camera_id)
+            sx, sy = cam.width / float(v.width), cam.height / float(v.height)
+            K = np.asarray(v.K, dtype=np.float64)
+            cam.params = [K[0, 0] * sx, K[1, 1] * sy, K[0, 2] * sx, K[1, 2] * sy]
+            db.update_camera(cam)
+            rec.add_camera(cam)
+        for rig in db.read_all_rigs():  # pycolmap wants a rig's cameras before the rig
+            rec.add_rig(rig)
+        frames = {f.frame_id: f for f in db.read_all_frames()}
+        view_of = {}
+        for i, (v, f) in enumerate(zip(scene.views, files)):
+            im = by_name[f]
+            frame = frames[im.frame_id]
+            # one camera per rig and frame (PER_IMAGE extraction): rig_from_world is cam_from_world
+            frame.rig_from_world = pycolmap.Rigid3d(np.asarray(v.cam_from_world, dtype=np.float64)[:3, :])
+            rec.add_frame(frame)
+            rec.add_image(im)
+            rec.register_frame(frame.frame_id)
+            view_of[im.image_id] = i
+        return rec, view_of
+    finally:
+        db.close()
+
+
+def _triangulation_options(pycolmap, tolerant: bool):
+    """COLMAP's triangulation options; tolerant ones for the first pass, where the given poses
+    can be several pixels off and the defaults (2 degrees, 4 px) would drop their observations."""
+    o = pycolmap.IncrementalPipelineOptions()
+    if tolerant:
+        t = o.triangulation
+        t.create_max_angle_error = t.continue_max_angle_error = 6.0
+        t.merge_max_reproj_error = t.complete_max_reproj_error = 12.0
+        t.re_max_angle_error = 10.0
+        o.mapper.filter_max_reproj_error = 12.0
+    return o
+
+
+def _triangulate(pycolmap, rec, db_path, img_dir, work, token, check, tolerant: bool):
+    out = os.path.join(work, "triangulated")
+    os.makedirs(out, exist_ok=True)
+    try:
+        return pycolmap.triangulate_points(rec, db_path, img_dir, out, clear_points=True,
+                                           options=_triangulation_options(pycolmap, tolerant),
+                                           cancellation_token=token)
+    except Exception as e:
+        check()  # a cancelled token surfaces as an exception
+        raise DelsError(f"camera refinement failed: {one_line(e)}") from None
+
+
+def _bundle(pycolmap, rec, priors, kept_ids, filters, report, check, at: float, span: float):
+    """Bundle adjustment rounds with the centre priors (kept views left out, so unchanged);
+    observations above filters[r] px dropped after round r. Returns the reconstruction: `rec`
+    adjusted, or the last state before a round that lost most points (a diverged solve)."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = False
+    options.refine_principal_point = False
+    options.refine_extra_params = False
+    options.print_summary = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.solver_options.max_num_iterations = BA_ITERATIONS
+    for r, px in enumerate(filters):
+        check()
+        report(at + span * r / len(filters), "Refining cameras: bundle adjustment")
+        config = pycolmap.BundleAdjustmentConfig()
+        for iid in rec.images:
+            if iid not in kept_ids:
+                config.add_image(iid)
+        for cid in rec.cameras:
+            config.set_constant_cam_intrinsics(cid)
+        last = pycolmap.Reconstruction(rec)
+        used = [priors[iid] for iid in rec.images if iid not in kept_ids]
+        pycolmap.create_pose_prior_bundle_adjuster(options, pycolmap.PosePriorBundleAdjustmentOptions(),
+                                                   config, used, rec).solve()
+        rec.update_point_3d_errors()
+        pycolmap.ObservationManager(rec).filter_all_points3D(px, MIN_TRI_ANGLE)
+        if rec.num_points3D() < max(MIN_POINTS, last.num_points3D() // 2):
+            log.warning("camera refinement: bundle adjustment round %d lost most points; "
+                        "keeping the state before it", r + 1)
+            return last
+    return rec
+
+
+def _groups(rec, ids) -> list[list[int]]:
+    """Views (image ids) linked, directly or through others, by MIN_LINK shared points."""
+    shared: dict[tuple[int, int], int] = {}
+    for p in rec.points3D.values():
+        seen = sorted({el.image_id for el in p.track.elements if el.image_id in ids})
+        for a in range(len(seen)):
+            for b in range(a + 1, len(seen)):
+                shared[(seen[a], seen[b])] = shared.get((seen[a], seen[b]), 0) + 1
+    parent = {i: i for i in ids}
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+    for (a, b), k in shared.items():
+        if k >= MIN_LINK:
+            parent[root(a)] = root(b)
+    groups: dict[int, list[int]] = {}
+    for i in ids:
+        groups.setdefault(root(i), []).append(i)
+    return list(groups.values())
+
+
+def _weak_views(rec, min_observations: int) -> set:
+    return {iid for iid, im in rec.images.items() if im.num_points3D < min_observations}
+
+
+def _adjust(pycolmap, given, scene: Scene, view_of: dict, db_path, img_dir, work, token, report,
+            check, min_observations: int) -> tuple[Scene, RefinementReport]:
+    """Triangulate with the given poses, adjust; triangulate again with the adjusted poses (the
+    views the first pass could not use join), adjust again; bring the frame back."""
+    report(0.6, "Refining cameras: triangulating")
+    rec = _triangulate(pycolmap, given, db_path, img_dir, work, token, check, tolerant=True)
+    check()
+    if rec.num_points3D() < MIN_POINTS:
+        raise DelsError(f"camera refinement failed: only {rec.num_points3D()} features match "
+                        "across the photos (too little texture or overlap); reconstruct "
+                        "without refining the cameras")
+    before = float(rec.compute_mean_reprojection_error())
+    # weak priors on the given centres (PRIOR_SIGMA x the median point depth) hold each camera's
+    # place and the scale; the images decide the shape
+    zs = []
+    for iid, im in rec.images.items():
+        T = np.asarray(scene.views[view_of[iid]].cam_from_world)
+        pts = [rec.points3D[p.point3D_id].xyz for p in im.points2D if p.has_point3D()]
+        if pts:
+            zs.append((np.asarray(pts) @ T[:3, :3].T + T[:3, 3])[:, 2])
+    sigma = PRIOR_SIGMA * max(float(np.median(np.concatenate(zs))), 1e-9)
+    priors = {iid: pycolmap.PosePrior(corr_data_id=im.data_id,
+                                      position=scene.views[view_of[iid]].projection_center(),
+                                      position_covariance=np.eye(3) * sigma ** 2,
+                                      coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN)
+              for iid, im in rec.images.items()}
+    kept_ids = _weak_views(rec, min_observations)
+    if len(rec.images) - len(kept_ids) < 2:
+        raise DelsError(f"camera refinement failed: fewer than two views have {min_observations} "
+                        "matched features; reconstruct without refining the cameras")
+    rec = _bundle(pycolmap, rec, priors, kept_ids, FILTER_PX, report, check, 0.65, 0.15)
+    report(0.8, "Refining cameras: triangulating again")
+    rec = _triangulate(pycolmap, rec, db_path, img_dir, work, token, check, tolerant=False)
+    check()
+    kept_ids = _weak_views(rec, min_observations)
+    if len(rec.images) - len(kept_ids) < 2:
+        raise DelsError(f"camera refinement failed: fewer than two views have {min_observations} "
+                        "matched features; reconstruct without refining the cameras")
+    rec = _bundle(pycolmap, rec, priors, kept_ids, FILTER_PX[1:], report, check, 0.85, 0.15)
+
+    def pose(iid):
+        T = np.eye(4)
+        T[:3, :] = np.asarray(rec.images[iid].cam_from_world().matrix(), dtype=np.float64)
+        return T
+
+    after = float(rec.compute_mean_reprojection_error())
+    # one similarity per group back to the given cameras; a view in no group of two keeps its pose
+    new_T: dict[int, np.ndarray] = {}
+    group_of: dict[int, int] = {}
+    groups = [g for g in _groups(rec, [i for i in rec.images if i not in kept_ids]) if len(g) >= 2]
+    for gi, g in enumerate(groups):
+        given_T = [np.asarray(scene.views[view_of[i]].cam_from_world, dtype=np.float64) for i in g]
+        sc, G, tau = _frame_back(given_T, [pose(i) for i in g])
+        for i in g:
+            T = pose(i)
+            R = T[:3, :3] @ G.T
+            new_T[i] = np.eye(4)
+            new_T[i][:3, :3], new_T[i][:3, 3] = R, sc * T[:3, 3] - R @ tau
+            group_of[i] = gi
+        for p in rec.points3D.values():
+            if p.track.elements and group_of.get(p.track.elements[0].image_id) == gi:
+                p.xyz = sc * G @ p.xyz + tau
+    if not new_T:
+        raise DelsError(f"camera refinement failed: no two views share {MIN_LINK} matched features; "
+                        "reconstruct without refining the cameras")
+    refined = sorted(new_T, key=view_of.get)
+    kept_ids = set(rec.images) - set(new_T)
+
+    views = list(scene.views)
+    rot, ctr = [], []
+    for iid, im in rec.images.items():
+        i = view_of[iid]
+        v = scene.views[i]
+        ids = np.array(sorted({p.point3D_id for p in im.points2D if p.has_point3D()}), dtype=np.int64)
+        if iid in group_of:  # only points placed in this view's own group's frame
+            ids = np.array([p for p in ids if group_of.get(rec.points3D[p].track.elements[0].image_id)
+                            == group_of[iid]], dtype=np.int64)
+        else:
+            ids = np.zeros((0,), np.int64)
+        xyz = np.array([rec.points3D[p].xyz for p in ids], dtype=np.float64).reshape(-1, 3)
+        T = new_T.get(iid, v.cam_from_world.copy())
+        if iid in new_T:
+            rot.append(_angle_deg(T[:3, :3] @ v.R.T))
+            ctr.append(float(np.linalg.norm(-T[:3, :3].T @ T[:3, 3] - v.projection_center())))
+        views[i] = dataclasses.replace(v, cam_from_world=T, points3D=xyz if iid in new_T else v.points3D,
+                                       point_ids=ids if iid in new_T else v.point_ids)
+    rep = RefinementReport(
+        views=len(views), refined=[scene.views[view_of[i]].name for i in refined],
+        kept=[scene.views[view_of[i]].name for i in sorted(kept_ids, key=view_of.get)], points=int(rec.num_points3D()),
+        reprojection_before_px=round(before, 4), reprojection_after_px=round(after, 4),
+        groups=len(groups),
+        rotation_change_deg=(round(float(np.median(rot)), 4), round(float(np.max(rot)), 4)),
+        centre_change=(float(np.median(ctr)), float(np.max(ctr))))
+    return dataclasses.replace(scene, views=views), rep

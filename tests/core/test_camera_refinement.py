@@ -1,0 +1,193 @@
+"""Camera refinement through real pycolmap on real images: the bundled sample with turned cameras,
+sun3d_room's real poses against its depth sensor, and the failure paths."""
+import dataclasses
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from dels_blender.core.camera_refinement import refine_cameras
+from dels_blender.core.errors import Cancelled, DelsError
+from dels_blender.core.io import read_colmap
+from dels_blender.core.io.images import load_image
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+SAMPLE = os.path.join(ROOT, "dels_blender", "samples", "synth_room")
+
+
+def _sample():
+    return read_colmap(os.path.join(SAMPLE, "sparse"), os.path.join(SAMPLE, "images"))
+
+
+def _angle(R):
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def _turned(scene, degrees, seed=0):
+    """Every view but the first turned by `degrees` about a random axis through its centre."""
+    rng = np.random.default_rng(seed)
+    views = []
+    for i, v in enumerate(scene.views):
+        T = v.cam_from_world.copy()
+        if i:
+            axis = rng.normal(size=3)
+            R = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(degrees))[0]
+            c = v.projection_center()
+            T[:3, :3] = R @ T[:3, :3]
+            T[:3, 3] = -T[:3, :3] @ c
+        views.append(dataclasses.replace(v, cam_from_world=T))
+    return dataclasses.replace(scene, views=views)
+
+
+def _relative_errors(scene, truth):
+    """Angle (degrees) between each view's rotation relative to the first and the true one."""
+    return [_angle((v.R @ scene.views[0].R.T) @ (t.R @ truth.views[0].R.T).T)
+            for v, t in zip(scene.views[1:], truth.views[1:])]
+
+
+def test_turned_cameras_come_back_and_the_frame_stays():
+    truth = _sample()
+    noisy = _turned(truth, 1.0)
+    # half the views as in-memory pixels without a file (as the add-on hands over Blender images)
+    views = list(noisy.views)
+    for i in (3, 4, 5):
+        views[i] = dataclasses.replace(views[i], image=load_image(views[i].image_path), image_path=None)
+    noisy = dataclasses.replace(noisy, views=views)
+    before = [v.cam_from_world.copy() for v in noisy.views]
+    assert min(_relative_errors(noisy, truth)) > 0.99
+
+    refined, rep = refine_cameras(noisy)
+
+    errs = _relative_errors(refined, truth)
+    assert max(errs) < 0.4 and np.median(errs) < 0.2, errs
+    depth = float(np.median(np.concatenate([v.point_depths() for v in truth.views])))
+    # the prior holds the centres: the scene keeps its frame and scale
+    for v, t in zip(refined.views, truth.views):
+        assert np.linalg.norm(v.projection_center() - t.projection_center()) < 0.02 * depth
+    assert rep.refined == truth.names() and rep.kept == [] and rep.points >= 50
+    assert rep.reprojection_after_px < 0.6 < rep.reprojection_before_px
+    assert 0.5 < rep.rotation_change_deg[0] < 1.5
+    # intrinsics, names and pixels are the given ones; sparse points are the triangulated features
+    for v, n in zip(refined.views, noisy.views):
+        assert v.name == n.name and np.array_equal(v.K, n.K) and (v.width, v.height) == (n.width, n.height)
+        assert len(v.points3D) == len(v.point_ids) > 10
+        Xc = v.points3D @ v.R.T + v.t
+        assert (Xc[:, 2] > 0).all()
+    # the input scene is untouched
+    assert all(np.array_equal(b, v.cam_from_world) for b, v in zip(before, noisy.views))
+
+
+def test_exact_cameras_stay_where_they_are():
+    truth = _sample()
+    refined, rep = refine_cameras(truth)
+    # the floor of 163 SIFT points at 320×240: a tenth of a degree, under a pixel
+    errs = _relative_errors(refined, truth)
+    assert max(errs) < 0.3 and np.median(errs) < 0.12, errs
+    assert rep.rotation_change_deg[1] < 0.3
+
+
+def _sift_misalignment(scene, root, pairs):
+    """Median distance (px) between SIFT matches and where the depth sensor's depth maps the
+    reference keypoint with the scene's cameras: how well the poses agree with the pixels."""
+    sift = cv2.SIFT_create(2000)
+    errs = []
+    for r, s in pairs:
+        vr, vs = scene.view(r), scene.view(s)
+        gr = cv2.imread(os.path.join(root, "images", r), cv2.IMREAD_GRAYSCALE)
+        gs = cv2.imread(os.path.join(root, "images", s), cv2.IMREAD_GRAYSCALE)
+        depth = cv2.imread(os.path.join(root, "depth_gt", r), cv2.IMREAD_UNCHANGED) / 1000.0
+        kr, dr = sift.detectAndCompute(gr, None)
+        ks, ds = sift.detectAndCompute(gs, None)
+        for m, n in cv2.BFMatcher().knnMatch(dr, ds, k=2):
+            if m.distance > 0.7 * n.distance:
+                continue
+            u, v = kr[m.queryIdx].pt  # OpenCV's first pixel centre is at 0: COLMAP's is at 0.5
+            z = depth[int(v), int(u)]
+            if z <= 0:
+                continue
+            X = vr.R.T @ (np.linalg.inv(vr.K) @ np.array([u + 0.5, v + 0.5, 1.0]) * z - vr.t)
+            p = vs.K @ (vs.R @ X + vs.t)
+            errs.append(np.linalg.norm(p[:2] / p[2] - np.array(ks[m.trainIdx].pt) - 0.5))
+    return float(np.median(errs))
+
+
+def test_sun3d_poses_agree_with_the_depth_sensor_after_refinement(shared_data):
+    root = shared_data("sun3d_room")
+    scene = read_colmap(os.path.join(root, "sparse"), os.path.join(root, "images"))
+    # the second fragment's first 12 frames, and pairs of them a few frames apart
+    names = sorted(scene.names())[21:33]
+    sub = dataclasses.replace(scene, views=[scene.view(n) for n in names], pairs=None)
+    pairs = [(names[i], names[i + 3]) for i in range(0, 9, 2)]
+    refined, rep = refine_cameras(sub)
+    given_px, refined_px = _sift_misalignment(sub, root, pairs), _sift_misalignment(refined, root, pairs)
+    assert given_px > 2.0 and refined_px < 0.6 * given_px, (given_px, refined_px)
+    assert len(rep.refined) >= 10
+
+
+def test_textureless_photos_fail_with_one_line(tmp_path):
+    truth = _sample()
+    grey = [dataclasses.replace(v, image=np.full((v.height, v.width, 3), 128, np.uint8), image_path=None)
+            for v in truth.views]
+    with pytest.raises(DelsError) as e:
+        refine_cameras(dataclasses.replace(truth, views=grey))
+    msg = str(e.value)
+    assert msg.startswith("camera refinement failed") and "\n" not in msg
+
+
+def test_one_view_and_missing_pixels_are_refused():
+    truth = _sample()
+    with pytest.raises(DelsError, match="at least two views"):
+        refine_cameras(dataclasses.replace(truth, views=truth.views[:1]))
+    bare = [dataclasses.replace(truth.views[0], image_path=None)] + truth.views[1:]
+    with pytest.raises(DelsError, match="neither a file nor loaded pixels"):
+        refine_cameras(dataclasses.replace(truth, views=bare))
+
+
+def test_cancel_stops_it():
+    with pytest.raises(Cancelled):
+        refine_cameras(_sample(), cancel=lambda: True)
+
+
+def _ca2(depth, gt):
+    import cv2 as _cv
+    est = _cv.resize(depth, (gt.shape[1], gt.shape[0]), interpolation=_cv.INTER_NEAREST)
+    V = gt > 0
+    return float(((est > 0) & (np.abs(est - gt) < 0.02 * gt) & V).sum() / V.sum())
+
+
+def test_the_pipeline_refines_first_and_the_depth_gains(tmp_path):
+    """Turned cameras cost the search its matches; with refine_cameras the pipeline gets them back,
+    reports the refinement, spends the first tenth of the progress on it and writes the cameras."""
+    from dels_blender.core.config import DelsConfig, FusionOptions
+    from dels_blender.core.outputs import write_result
+    from dels_blender.core.pipeline import reconstruct
+    from dels_blender.core.weights_io import load_weights
+
+    truth = _sample()
+    noisy = _turned(truth, 1.0, seed=1)
+    ref = truth.views[2].name
+    z = np.load(os.path.join(SAMPLE, "depth_gt.npz"))
+    gt = dict(zip([str(n) for n in z["names"]], z["depth"]))[ref]
+    net = load_weights(None, "cpu")
+    base = DelsConfig(num_sources=3, device="cpu", refs=[ref], fusion=FusionOptions(fuse_all=False))
+    plain = reconstruct(noisy, base, model=net)
+    seen = []
+    refined = reconstruct(noisy, dataclasses.replace(base, refine_cameras=True), model=net,
+                          progress=lambda f, m: seen.append((f, m)))
+    assert plain.summary["camera_refinement"] is None and plain.refined_scene is None
+    rep = refined.summary["camera_refinement"]
+    assert len(rep["refined"]) == 6 and rep["reprojection_after_px"] < rep["reprojection_before_px"]
+    exact = _ca2(reconstruct(truth, base, model=net).views[0].depth, gt)
+    got, lost = _ca2(refined.views[0].depth, gt), _ca2(plain.views[0].depth, gt)
+    assert got > lost + 0.2 and got > exact - 0.05, (got, lost, exact)
+    assert seen[0][1].startswith("Refining cameras") and seen[-1][0] == 1.0
+    fracs = [f for f, _ in seen]
+    assert fracs == sorted(fracs)
+    assert max(f for f, m in seen if m.startswith("Refining cameras")) <= 0.1 + 1e-9
+    # the refined cameras are written as a COLMAP model that reads back
+    write_result(refined, str(tmp_path))
+    back = read_colmap(str(tmp_path / "refined_cameras"), os.path.join(SAMPLE, "images"))
+    for v in refined.refined_scene.views:
+        np.testing.assert_allclose(back.view(v.name).cam_from_world, v.cam_from_world, atol=1e-9)
+    assert not os.path.exists(str(tmp_path / "out_plain" / "refined_cameras"))
