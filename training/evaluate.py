@@ -278,15 +278,16 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
                               "weights", "sample_metrics.json")
 
 
-def evaluate_sample(weights=None, model=None, betas=(), search=None, coherent=True) -> dict:
+def evaluate_sample(weights=None, model=None, betas=(), search=None, coherent=True,
+                    refine_cameras=False) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px);
     `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it,
-    coherent=False the paper's per-view fusion rule."""
+    coherent=False the paper's per-view fusion rule, refine_cameras the camera refinement first."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), search=search or SearchOptions(),
-                     fusion=FusionOptions(fuse_all=False, coherent=coherent))
+                     fusion=FusionOptions(fuse_all=False, coherent=coherent), refine_cameras=refine_cameras)
     return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
 
@@ -316,7 +317,7 @@ def main(argv=None):
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", action="store_true",
-                    help="--scene: refine the scene's cameras against its photos first (the pipeline's option)")
+                    help="refine the cameras against the photos first (the pipeline's option), for every set")
     ap.add_argument("--json", help="write the metrics here")
     ap.add_argument("--sample", action="store_true",
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
@@ -331,7 +332,7 @@ def main(argv=None):
         rows, shares = [], []
         for scene, gts, sky in validation_scenes(args.val, w, h, with_sky=True):
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
-                             refs=list(gts), search=search, fusion=fusion)
+                             refs=list(gts), search=search, fusion=fusion, refine_cameras=args.refine_cameras)
             flat = {n: flat_pixels(scene.view(n).image) & ~sky[n] for n in gts}
             subsets = {"without_sky": {n: np.where(sky[n], 0, d).astype(d.dtype) for n, d in gts.items()},
                        "textured": {n: np.where(sky[n] | flat[n], 0, d).astype(d.dtype) for n, d in gts.items()}}
@@ -360,9 +361,12 @@ def main(argv=None):
             report[os.path.basename(os.path.normpath(args.scene))] = evaluate_scene(
                 scene, gts, cfg, previews=args.previews, model=model, betas=betas)
     if args.sample:
-        report["sample"] = evaluate_sample(model=model, betas=betas, search=search, coherent=fusion.coherent)
-        # the shipped claim is written only for the shipped weights under the default search and fusion
-        if not args.weights and search == SearchOptions() and fusion.coherent == FusionOptions().coherent:
+        report["sample"] = evaluate_sample(model=model, betas=betas, search=search, coherent=fusion.coherent,
+                                           refine_cameras=args.refine_cameras)
+        # the shipped claim is written only for the shipped weights under the default search, fusion
+        # and cameras
+        if (not args.weights and search == SearchOptions() and fusion.coherent == FusionOptions().coherent
+                and args.refine_cameras == DelsConfig().refine_cameras):
             keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
             with open(SAMPLE_METRICS, "w") as f:

@@ -4,7 +4,8 @@
 
 sun3d_previews.jpg: 4 references of sun3d_room (every 5th line of pairs.txt, 4 sources, 640 px),
 each row photo | estimate | ground truth | confidence, depth colours on the ground truth's 2-98 %
-range. middlebury_previews.jpg: temple view 1 and dino view 9 (no sparse points: the start depth is
+range; sun3d_refined_previews.jpg: the same with the cameras refined first (--refine-cameras).
+middlebury_previews.jpg: temple view 1 and dino view 9 (no sparse points: the start depth is
 the point closest to all optical axes), each row photo | estimate | confidence.
 """
 from __future__ import annotations
@@ -40,13 +41,14 @@ def _write_jpg(path: str, rgb: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def sun3d_sheet(root: str, model) -> np.ndarray:
+def sun3d_sheet(root: str, model, refine_cameras: bool = False) -> np.ndarray:
     from dels_blender.core.config import DelsConfig, FusionOptions
     from dels_blender.core.pipeline import reconstruct
     from .evaluate import gt_at, load_folder, preview_strip
     scene, gts = load_folder(root)
     refs = list(scene.pairs)[::5][:ROWS_SUN3D]
-    cfg = DelsConfig(num_sources=4, max_size=640, device="cpu", refs=refs, fusion=FusionOptions(fuse_all=False))
+    cfg = DelsConfig(num_sources=4, max_size=640, device="cpu", refs=refs, fusion=FusionOptions(fuse_all=False),
+                     refine_cameras=refine_cameras)
     res = reconstruct(scene, cfg, model=model)
     return _sheet([_row(preview_strip(vr, gt_at(gts[vr.name], vr.depth.shape))) for vr in res.views])
 
@@ -80,8 +82,10 @@ def main(argv=None):
     model = load_weights(args.weights, "cpu").eval()
     os.makedirs(args.out, exist_ok=True)
     _write_jpg(os.path.join(args.out, "sun3d_previews.jpg"), sun3d_sheet(os.path.join(args.data, "sun3d_room"), model))
+    _write_jpg(os.path.join(args.out, "sun3d_refined_previews.jpg"),
+               sun3d_sheet(os.path.join(args.data, "sun3d_room"), model, refine_cameras=True))
     _write_jpg(os.path.join(args.out, "middlebury_previews.jpg"), middlebury_sheet(args.data, model))
-    print(f"wrote {args.out}/sun3d_previews.jpg and middlebury_previews.jpg")
+    print(f"wrote {args.out}/sun3d_previews.jpg, sun3d_refined_previews.jpg and middlebury_previews.jpg")
 
 
 if __name__ == "__main__":

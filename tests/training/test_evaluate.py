@@ -120,15 +120,15 @@ def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):
 
 
 def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
-    """--sample --iterations reaches the search and --paper-fusion the fusion, and only the default
-    search and fusion may rewrite the shipped claim (sample_metrics.json); the scoring itself is
-    replaced here, the plumbing is real."""
+    """--sample --iterations reaches the search, --paper-fusion the fusion and --refine-cameras the
+    cameras, and only the default search, fusion and cameras may rewrite the shipped claim
+    (sample_metrics.json); the scoring itself is replaced here, the plumbing is real."""
     from dels_blender.core.config import ITERATION_PRESETS
 
     seen = []
 
-    def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True):
-        seen.append((search.iterations, coherent))
+    def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=False):
+        seen.append((search.iterations, coherent) + ((True,) if refine_cameras else ()))
         return {"ca<2%": 0.5}
 
     claim = tmp_path / "sample_metrics.json"
@@ -139,6 +139,8 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     assert seen == [(ITERATION_PRESETS["fast"], True)] and claim.read_text() == "{}"
     ev.main(["--sample", "--paper-fusion"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], False) and claim.read_text() == "{}"
+    ev.main(["--sample", "--refine-cameras"])
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, True) and claim.read_text() == "{}"
     ev.main(["--sample"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True)
     assert json.loads(claim.read_text())["metrics"] == {"ca<2%": 0.5}
