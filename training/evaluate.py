@@ -110,10 +110,19 @@ def per_source_metrics(vr, gt) -> list[dict]:
 
 
 def summarize(rows: list[dict]) -> dict:
-    """Mean of each figure over rows (NaN ignored); nested dicts (the β sweep) are averaged key by key."""
+    """Mean of each figure over rows (NaN ignored); nested dicts (the β sweep) are averaged key by key;
+    numbers in lists (the camera refinement's median / max pairs) element by element; names are left out."""
     keys = rows[0].keys() if rows else []
-    return {k: summarize([r[k] for r in rows]) if isinstance(rows[0][k], dict)
-            else float(np.nanmean([r[k] for r in rows])) for k in keys}
+    out = {}
+    for k in keys:
+        v = rows[0][k]
+        if isinstance(v, dict):
+            out[k] = summarize([r[k] for r in rows])
+        elif isinstance(v, (int, float, np.number)) and not isinstance(v, bool):
+            out[k] = float(np.nanmean([r[k] for r in rows]))
+        elif isinstance(v, (list, tuple)) and v and all(isinstance(x, (int, float)) for x in v):
+            out[k] = [float(x) for x in np.nanmean([r[k] for r in rows], axis=0)]
+    return out
 
 
 def emit_report(report: dict, json_path=None) -> None:

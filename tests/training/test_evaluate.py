@@ -144,3 +144,15 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     ev.main(["--sample"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True)
     assert json.loads(claim.read_text())["metrics"] == {"ca<2%": 0.5}
+
+
+def test_summarize_averages_figures_and_leaves_names_out():
+    """A scene's camera refinement report (names, (median, max) pairs) averages over scenes like the
+    figures beside it."""
+    rows = [{"ca<2%": 0.2, "by_beta": {"0": {"ca<2%": 0.1}},
+             "camera_refinement": {"refined": ["a.png"], "points": 10, "rotation_change_deg": (0.1, 0.3)}},
+            {"ca<2%": 0.4, "by_beta": {"0": {"ca<2%": 0.3}},
+             "camera_refinement": {"refined": ["b.png", "c.png"], "points": 20, "rotation_change_deg": (0.3, 0.5)}}]
+    got = ev.summarize(rows)
+    assert got["ca<2%"] == pytest.approx(0.3) and got["by_beta"]["0"]["ca<2%"] == pytest.approx(0.2)
+    assert got["camera_refinement"] == {"points": 15.0, "rotation_change_deg": [pytest.approx(0.2), pytest.approx(0.4)]}
