@@ -193,7 +193,6 @@ def _given_reconstruction(pycolmap, db_path: str, scene: Scene, files: list[str]
     try:
         by_name = {im.name: im for im in db.read_all_images()}
         rec = pycolmap.Reconstruction()
-        cams = []
         for v, f in zip(scene.views, files):
             if f not in by_name:
                 raise DelsError(f"camera refinement could not read image '{v.name}'")
