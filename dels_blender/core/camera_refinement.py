@@ -280,6 +280,7 @@ def _bundle(pycolmap, rec, priors, kept_ids, filters, report, check, at: float, 
 
 def _groups(rec, ids) -> list[list[int]]:
     """Views (image ids) linked, directly or through others, by MIN_LINK shared points."""
+    ids = set(ids)
     shared: dict[tuple[int, int], int] = {}
     for p in rec.points3D.values():
         seen = sorted({el.image_id for el in p.track.elements if el.image_id in ids})
@@ -297,13 +298,18 @@ def _groups(rec, ids) -> list[list[int]]:
         if k >= MIN_LINK:
             parent[root(a)] = root(b)
     groups: dict[int, list[int]] = {}
-    for i in ids:
+    for i in sorted(ids):
         groups.setdefault(root(i), []).append(i)
     return list(groups.values())
 
 
 def _weak_views(rec, min_observations: int) -> set:
-    return {iid for iid, im in rec.images.items() if im.num_points3D < min_observations}
+    """Views with too few triangulated features to refine; refuses when fewer than two are left."""
+    weak = {iid for iid, im in rec.images.items() if im.num_points3D < min_observations}
+    if len(rec.images) - len(weak) < 2:
+        raise DelsError(f"camera refinement failed: fewer than two views have {min_observations} "
+                        "matched features; reconstruct without refining the cameras")
+    return weak
 
 
 def _adjust(pycolmap, given, scene: Scene, view_of: dict, db_path, img_dir, work, token, report,
@@ -333,17 +339,11 @@ def _adjust(pycolmap, given, scene: Scene, view_of: dict, db_path, img_dir, work
                                       coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN)
               for iid, im in rec.images.items()}
     kept_ids = _weak_views(rec, min_observations)
-    if len(rec.images) - len(kept_ids) < 2:
-        raise DelsError(f"camera refinement failed: fewer than two views have {min_observations} "
-                        "matched features; reconstruct without refining the cameras")
     rec = _bundle(pycolmap, rec, priors, kept_ids, FILTER_PX, report, check, 0.65, 0.15)
     report(0.8, "Refining cameras: triangulating again")
     rec = _triangulate(pycolmap, rec, db_path, img_dir, work, token, check, tolerant=False)
     check()
     kept_ids = _weak_views(rec, min_observations)
-    if len(rec.images) - len(kept_ids) < 2:
-        raise DelsError(f"camera refinement failed: fewer than two views have {min_observations} "
-                        "matched features; reconstruct without refining the cameras")
     rec = _bundle(pycolmap, rec, priors, kept_ids, FILTER_PX[1:], report, check, 0.85, 0.15)
 
     def pose(iid):
@@ -353,45 +353,44 @@ def _adjust(pycolmap, given, scene: Scene, view_of: dict, db_path, img_dir, work
 
     after = float(rec.compute_mean_reprojection_error())
     # one similarity per group back to the given cameras; a view in no group of two keeps its pose
-    new_T: dict[int, np.ndarray] = {}
-    group_of: dict[int, int] = {}
     groups = [g for g in _groups(rec, [i for i in rec.images if i not in kept_ids]) if len(g) >= 2]
-    for gi, g in enumerate(groups):
+    if not groups:
+        raise DelsError(f"camera refinement failed: no two views share {MIN_LINK} matched features; "
+                        "reconstruct without refining the cameras")
+    group_of = {i: gi for gi, g in enumerate(groups) for i in g}
+    sims = []
+    new_T: dict[int, np.ndarray] = {}
+    for g in groups:
         given_T = [np.asarray(scene.views[view_of[i]].cam_from_world, dtype=np.float64) for i in g]
         sc, G, tau = _frame_back(given_T, [pose(i) for i in g])
+        sims.append((sc, G, tau))
         for i in g:
             T = pose(i)
             R = T[:3, :3] @ G.T
             new_T[i] = np.eye(4)
             new_T[i][:3, :3], new_T[i][:3, 3] = R, sc * T[:3, 3] - R @ tau
-            group_of[i] = gi
-        for p in rec.points3D.values():
-            if p.track.elements and group_of.get(p.track.elements[0].image_id) == gi:
-                p.xyz = sc * G @ p.xyz + tau
-    if not new_T:
-        raise DelsError(f"camera refinement failed: no two views share {MIN_LINK} matched features; "
-                        "reconstruct without refining the cameras")
+    # a point belongs to the group of the first view in its track (None: a kept view's)
+    point_group = {pid: group_of.get(p.track.elements[0].image_id) if p.track.elements else None
+                   for pid, p in rec.points3D.items()}
+    for pid, gi in point_group.items():
+        if gi is not None:
+            sc, G, tau = sims[gi]
+            rec.points3D[pid].xyz = sc * G @ rec.points3D[pid].xyz + tau
     refined = sorted(new_T, key=view_of.get)
     kept_ids = set(rec.images) - set(new_T)
 
     views = list(scene.views)
     rot, ctr = [], []
-    for iid, im in rec.images.items():
-        i = view_of[iid]
-        v = scene.views[i]
-        ids = np.array(sorted({p.point3D_id for p in im.points2D if p.has_point3D()}), dtype=np.int64)
-        if iid in group_of:  # only points placed in this view's own group's frame
-            ids = np.array([p for p in ids if group_of.get(rec.points3D[p].track.elements[0].image_id)
-                            == group_of[iid]], dtype=np.int64)
-        else:
-            ids = np.zeros((0,), np.int64)
+    for iid in refined:
+        v = scene.views[view_of[iid]]
+        # only points placed in this view's own group's frame
+        ids = np.array(sorted({p.point3D_id for p in rec.images[iid].points2D if p.has_point3D()
+                               and point_group[p.point3D_id] == group_of[iid]}), dtype=np.int64)
         xyz = np.array([rec.points3D[p].xyz for p in ids], dtype=np.float64).reshape(-1, 3)
-        T = new_T.get(iid, v.cam_from_world.copy())
-        if iid in new_T:
-            rot.append(_angle_deg(T[:3, :3] @ v.R.T))
-            ctr.append(float(np.linalg.norm(-T[:3, :3].T @ T[:3, 3] - v.projection_center())))
-        views[i] = dataclasses.replace(v, cam_from_world=T, points3D=xyz if iid in new_T else v.points3D,
-                                       point_ids=ids if iid in new_T else v.point_ids)
+        T = new_T[iid]
+        rot.append(_angle_deg(T[:3, :3] @ v.R.T))
+        ctr.append(float(np.linalg.norm(-T[:3, :3].T @ T[:3, 3] - v.projection_center())))
+        views[view_of[iid]] = dataclasses.replace(v, cam_from_world=T, points3D=xyz, point_ids=ids)
     rep = RefinementReport(
         views=len(views), refined=[scene.views[view_of[i]].name for i in refined],
         kept=[scene.views[view_of[i]].name for i in sorted(kept_ids, key=view_of.get)], points=int(rec.num_points3D()),
