@@ -6,7 +6,9 @@ off the true match: on the synthetic split a 4 px camera error halves the share 
 (sun3d_room's: 7 px median between its pairs' SIFT matches and where its depth sensor maps them).
 This step re-estimates them from the photos with pycolmap, keeping the given intrinsics:
 
-1. SIFT features of every view, exhaustive matching with geometric verification;
+1. SIFT features of every view, matching with geometric verification: every pair up to
+   MAX_EXHAUSTIVE views, above that each view with the MATCH_NEIGHBOURS views whose frusta overlap
+   its own most under the given poses (`matching_pairs`), so the cost grows with n, not n²;
 2. triangulation of the matches with the given poses (tolerant: the poses are off), bundle
    adjustment of poses and points (Cauchy loss, intrinsics fixed, a weak Gaussian prior holding
    each camera centre near its given place, which also keeps the solve from diverging),
@@ -37,6 +39,7 @@ import numpy as np
 from .colmap_tasks import CancelWatch, QuietColmap, one_line, require_pycolmap
 from .errors import Cancelled, DelsError
 from .scene import Scene
+from .view_selection import frustum_overlap
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +50,8 @@ PRIOR_SIGMA = 0.05        # of the median point depth: a weak hold on the given 
 MIN_LINK = 10             # shared triangulated features that put two views in one group
 BA_ITERATIONS = 300       # COLMAP's default 100 ends before convergence on 50 views
 SEED = 0                  # RANSAC draws random samples (threads still reorder some work)
+MAX_EXHAUSTIVE = 40       # views up to which every pair is matched
+MATCH_NEIGHBOURS = 20     # above: views each view is matched with, by frustum overlap
 
 
 @dataclass
@@ -164,8 +169,17 @@ def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]
                                           cancellation_token=token)
                 check()
                 given, view_of = _given_reconstruction(pycolmap, db_path, scene, files)
-                report(0.35, f"Refining cameras: matching {n * (n - 1) // 2} pairs")
-                pycolmap.match_exhaustive(db_path, cancellation_token=token)
+                pairs = matching_pairs(scene)
+                if pairs is None:
+                    report(0.35, f"Refining cameras: matching {n * (n - 1) // 2} pairs")
+                    pycolmap.match_exhaustive(db_path, cancellation_token=token)
+                else:
+                    report(0.35, f"Refining cameras: matching {len(pairs)} overlapping pairs")
+                    listing = os.path.join(work, "pairs.txt")
+                    with open(listing, "w") as f:
+                        f.writelines(f"{files[i]} {files[j]}\n" for i, j in pairs)
+                    pycolmap.match_image_pairs(db_path, pairing_options=pycolmap.ImportedPairingOptions(
+                        match_list_path=listing), cancellation_token=token)
             except Cancelled:
                 raise
             except DelsError:
@@ -183,6 +197,28 @@ def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]
     log.info("%s (%.1f s)", rep.line(), rep.seconds)
     report(1.0, "Refining cameras: done")
     return refined_scene, rep
+
+
+def matching_pairs(scene: Scene, max_exhaustive: Optional[int] = None,
+                   neighbours: Optional[int] = None) -> Optional[list[tuple[int, int]]]:
+    """None (match every pair) for up to max_exhaustive views (default MAX_EXHAUSTIVE); above, the
+    pairs (i, j), i < j, of view indices that link each view with the `neighbours` (default
+    MATCH_NEIGHBOURS) views sharing most of its frustum under the given poses
+    (`view_selection.frustum_overlap`, in either direction; ties go to the nearer centre)."""
+    max_exhaustive = MAX_EXHAUSTIVE if max_exhaustive is None else max_exhaustive
+    neighbours = MATCH_NEIGHBOURS if neighbours is None else neighbours
+    n = len(scene.views)
+    if n <= max_exhaustive:
+        return None
+    overlap = np.stack([frustum_overlap(scene, v) for v in scene.views])
+    overlap = np.maximum(overlap, overlap.T)
+    centres = np.stack([v.projection_center() for v in scene.views])
+    dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    pairs = set()
+    for i in range(n):
+        order = [j for j in np.lexsort((dist[i], -overlap[i])) if j != i][:neighbours]
+        pairs.update((min(i, j), max(i, j)) for j in order)
+    return sorted((int(i), int(j)) for i, j in pairs)
 
 
 def _given_reconstruction(pycolmap, db_path: str, scene: Scene, files: list[str]):

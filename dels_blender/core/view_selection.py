@@ -90,6 +90,28 @@ def _inside(src: View, X: np.ndarray) -> np.ndarray:
     return (z > 0) & (u >= 0) & (u <= src.width) & (v >= 0) & (v <= src.height)
 
 
+def frustum_overlap(scene: Scene, ref: View) -> np.ndarray:
+    """Per view of the scene, the share of the reference's pixel grid, placed at half, once and
+    twice its scene depth, that the view sees (0 for the reference itself): which views can share
+    image features with it, whatever their baseline."""
+    depth = _scene_depth(ref, scene)
+    X = np.concatenate([_ref_grid(ref, depth * f)[0] for f in (0.5, 1.0, 2.0)])   # [P, 3], equal thirds
+    # _inside for all views at once (pair selection for hundreds of views calls this per view)
+    R = np.stack([v.R for v in scene.views])
+    t = np.stack([v.t for v in scene.views])
+    K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
+    Xc = X[None] @ R.transpose(0, 2, 1) + t[:, None]          # [n, P, 3]
+    uvw = Xc @ K.transpose(0, 2, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]
+    W = np.array([float(w.width) for w in scene.views])[:, None]
+    H = np.array([float(w.height) for w in scene.views])[:, None]
+    inside = (Xc[..., 2] > 0) & (u >= 0) & (u <= W) & (v >= 0) & (v <= H)
+    share = inside.mean(axis=1)
+    share[[i for i, w in enumerate(scene.views) if w is ref]] = 0.0
+    return share
+
+
 def covisibility_scores(scene: Scene, ref: View) -> dict[str, float]:
     """{source name: MVSNet score} over views sharing sparse points with the reference."""
     scores: dict[str, float] = {}

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from dels_blender.core import camera_refinement
 from dels_blender.core.camera_refinement import refine_cameras
 from dels_blender.core.errors import Cancelled, DelsError
 from dels_blender.core.io import read_colmap
@@ -191,3 +192,42 @@ def test_the_pipeline_refines_first_and_the_depth_gains(tmp_path):
     for v in refined.refined_scene.views:
         np.testing.assert_allclose(back.view(v.name).cam_from_world, v.cam_from_world, atol=1e-9)
     assert not os.path.exists(str(tmp_path / "out_plain" / "refined_cameras"))
+
+
+def _corridor(n, spacing=0.5, wall=5.0):
+    """n cameras in a row along x, all facing a wall `wall` ahead (about 4 m of it in view each)."""
+    from dels_blender.core.scene import Scene, View
+    K = np.array([[320.0, 0, 160], [0, 320.0, 120], [0, 0, 1]])
+    views = []
+    for i in range(n):
+        T = np.eye(4)
+        T[:3, :3] = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])   # camera z = world y
+        T[:3, 3] = -T[:3, :3] @ np.array([i * spacing, 0.0, 0.0])
+        views.append(View(f"v{i:03d}.png", K, T, 320, 240, depth_range=(wall, wall)))
+    return Scene(views)
+
+
+def test_matching_pairs_are_every_pair_for_small_scenes_and_overlapping_neighbours_above():
+    assert camera_refinement.matching_pairs(_corridor(camera_refinement.MAX_EXHAUSTIVE)) is None
+    n, k = 60, 6
+    pairs = camera_refinement.matching_pairs(_corridor(n), max_exhaustive=40, neighbours=k)
+    assert pairs == sorted(set(pairs)) and all(0 <= i < j < n for i, j in pairs)
+    # each view is linked with the k views beside it (the only ones that see its part of the wall),
+    # nothing farther: k·n/2 .. k·n pairs instead of n(n-1)/2
+    assert all(j - i <= k for i, j in pairs)
+    for v in range(n):
+        assert len({j for i, j in pairs if i == v} | {i for i, j in pairs if j == v}) >= k
+    assert len(pairs) < n * k
+
+
+def test_turned_cameras_come_back_with_overlap_matching(monkeypatch):
+    # the path large scenes take (a pair list for pycolmap), here forced on the 6-view sample
+    monkeypatch.setattr(camera_refinement, "MAX_EXHAUSTIVE", 0)
+    monkeypatch.setattr(camera_refinement, "MATCH_NEIGHBOURS", 3)
+    truth = _sample()
+    messages = []
+    refined, rep = refine_cameras(_turned(truth, 1.0), progress=lambda f, m: messages.append(m))
+    assert any("overlapping pairs" in m for m in messages), messages
+    assert not any("matching 15 pairs" in m for m in messages)
+    errs = _relative_errors(refined, truth)
+    assert rep.refined == truth.names() and max(errs) < 0.4 and np.median(errs) < 0.2, errs
