@@ -45,9 +45,10 @@ def _parser():
     p.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
-    p.add_argument("--refine-cameras", action="store_true",
+    p.add_argument("--refine-cameras", nargs="?", const="on", default=None, choices=("off", "auto", "on"),
                    help="re-estimate the poses against the photos before reconstructing (pycolmap), for "
-                        "cameras from a tracker, a phone or another program")
+                        "cameras from a tracker, a phone or another program: 'on' (the flag alone), 'auto' "
+                        "(only where the photos disagree with the cameras; the panel's default) or 'off'")
     p.add_argument("--beta", type=float, default=None)
     p.add_argument("--no-fuse", action="store_true", help="skip the fused multi-view cloud")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
@@ -131,8 +132,8 @@ def run(argv) -> None:
         s.subpartition = False
     if args.paper_fusion:
         s.coherent_fusion = False
-    if args.refine_cameras:
-        s.refine_cameras = True
+    if args.refine_cameras is not None:
+        s.refine_cameras = args.refine_cameras.upper()
     prefs = bpy.context.preferences.addons[addon].preferences
     if args.device is not None:
         s.device = args.device

@@ -31,9 +31,13 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Coherent Fusion", default=True,
         description="Of each view's per-source depths prefer those that agree with their neighbourhood; "
                     "off: the finest depth partition alone, the paper's rule")
-    refine_cameras: BoolProperty(
-        name="Refine Cameras", default=False,
-        description="First re-estimate the camera poses against the photos (SIFT features and bundle "
+    refine_cameras: EnumProperty(
+        name="Refine Cameras", default="AUTO",
+        items=[("AUTO", "Auto", "Refine where the photos' feature matches disagree with the cameras by more "
+                                "than a pixel (a check of a few seconds; skipped without pycolmap)"),
+               ("ON", "On", "Always re-estimate the camera poses against the photos first"),
+               ("OFF", "Off", "Use the cameras as given")],
+        description="Re-estimate the camera poses against the photos first (SIFT features and bundle "
                     "adjustment, with pycolmap), for cameras from a tracker, a phone or another program "
                     "that disagree with the pixels; the camera objects themselves are not changed")
     beta: FloatProperty(
@@ -78,7 +82,7 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             weights=weights,
             refs=list(refs) if refs is not None else None,
             threads=prefs.threads if prefs is not None else 0,
-            refine_cameras=self.refine_cameras,
+            refine_cameras=self.refine_cameras.lower(),
             search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
                                  subpartition=self.subpartition),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,

@@ -288,21 +288,24 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 
 
 def evaluate_sample(weights=None, model=None, betas=(), search=None, coherent=True,
-                    refine_cameras=False) -> dict:
+                    refine_cameras=None) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px);
     `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it,
-    coherent=False the paper's per-view fusion rule, refine_cameras the camera refinement first."""
+    coherent=False the paper's per-view fusion rule, refine_cameras the camera refinement mode (None: the
+    pipeline's default)."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), search=search or SearchOptions(),
-                     fusion=FusionOptions(fuse_all=False, coherent=coherent), refine_cameras=refine_cameras)
+                     fusion=FusionOptions(fuse_all=False, coherent=coherent),
+                     refine_cameras=DelsConfig().refine_cameras if refine_cameras is None else refine_cameras)
     return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
 
 def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from dels_blender.core.config import ITERATION_PRESETS, DelsConfig, FusionOptions, SearchOptions, parse_iterations
+    from dels_blender.core.config import (ITERATION_PRESETS, REFINE_MODES, DelsConfig, FusionOptions, SearchOptions,
+                                          parse_iterations)
     from dels_blender.core.weights_io import load_weights
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--val", type=int, default=0, help="number of synthetic validation scenes")
@@ -325,8 +328,10 @@ def main(argv=None):
                     help="the last partition's centre as the estimate (the paper's), no refinement inside it")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
-    ap.add_argument("--refine-cameras", action="store_true",
-                    help="refine the cameras against the photos first (the pipeline's option), for every set")
+    ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,
+                    choices=REFINE_MODES,
+                    help="the pipeline's camera refinement, for every set: on (the flag alone), auto (the default, "
+                         "as the pipeline's) or off (the given cameras, as PEERS.md's peers ran)")
     ap.add_argument("--json", help="write the metrics here")
     ap.add_argument("--sample", action="store_true",
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")

@@ -4,7 +4,8 @@
 
 sun3d_previews.jpg: 4 references of sun3d_room (every 5th line of pairs.txt, 4 sources, 640 px),
 each row photo | estimate | ground truth | confidence, depth colours on the ground truth's 2-98 %
-range; sun3d_refined_previews.jpg: the same with the cameras refined first (--refine-cameras).
+range, on the given cameras (--refine-cameras off); sun3d_refined_previews.jpg: the same with the cameras refined
+first (--refine-cameras on; the default "auto" refines sun3d's too).
 middlebury_previews.jpg: temple view 1 and dino view 9 (no sparse points: the start depth is
 the point closest to all optical axes), each row photo | estimate | confidence.
 """
@@ -41,7 +42,7 @@ def _write_jpg(path: str, rgb: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def sun3d_sheet(root: str, model, refine_cameras: bool = False) -> np.ndarray:
+def sun3d_sheet(root: str, model, refine_cameras: str = "off") -> np.ndarray:
     from dels_blender.core.config import DelsConfig, FusionOptions
     from dels_blender.core.pipeline import reconstruct
     from .evaluate import gt_at, load_folder, preview_strip
@@ -83,7 +84,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     _write_jpg(os.path.join(args.out, "sun3d_previews.jpg"), sun3d_sheet(os.path.join(args.data, "sun3d_room"), model))
     _write_jpg(os.path.join(args.out, "sun3d_refined_previews.jpg"),
-               sun3d_sheet(os.path.join(args.data, "sun3d_room"), model, refine_cameras=True))
+               sun3d_sheet(os.path.join(args.data, "sun3d_room"), model, refine_cameras="on"))
     _write_jpg(os.path.join(args.out, "middlebury_previews.jpg"), middlebury_sheet(args.data, model))
     print(f"wrote {args.out}/sun3d_previews.jpg, sun3d_refined_previews.jpg and middlebury_previews.jpg")
 

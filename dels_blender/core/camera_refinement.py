@@ -22,6 +22,12 @@ This step re-estimates them from the photos with pycolmap, keeping the given int
 
 Views with fewer than `min_observations` triangulated features, or in no group of two, keep their
 given pose.
+
+`only_if_off_px` (the pipeline's "auto" mode) first measures how far the verified feature matches lie
+from the epipolar lines of the given cameras (`_epipolar_error`, before any triangulation can absorb
+part of it) and keeps every pose when that median is within the bound: SIFT's own noise is 0.2-0.5 px
+on exact cameras (the bundled sample, the validation renders, Middlebury's calibrated rings), a
+quarter of a degree of turn gives 1.1 px at 320×240, sun3d_room's poses 2.1 px.
 """
 from __future__ import annotations
 
@@ -50,6 +56,7 @@ PRIOR_SIGMA = 0.05        # of the median point depth: a weak hold on the given 
 MIN_LINK = 10             # shared triangulated features that put two views in one group
 BA_ITERATIONS = 300       # COLMAP's default 100 ends before convergence on 50 views
 SEED = 0                  # RANSAC draws random samples (threads still reorder some work)
+AUTO_OFF_PX = 1.0         # "auto": refine only when the matches are farther than this from the given lines
 MAX_EXHAUSTIVE = 40       # views up to which every pair is matched
 MATCH_NEIGHBOURS = 20     # above: views each view is matched with, by frustum overlap
 
@@ -67,12 +74,19 @@ class RefinementReport:
     reprojection_after_px: float = 0.0
     rotation_change_deg: tuple[float, float] = (0.0, 0.0)   # median, max over refined views
     centre_change: tuple[float, float] = (0.0, 0.0)         # median, max over refined views
+    epipolar_px: float = float("nan")   # median distance of the matches from the given cameras' epipolar lines
+    agree: bool = False                 # only_if_off_px: the given cameras agreed, nothing was refined
     seconds: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     def line(self) -> str:
+        if self.agree and not np.isfinite(self.epipolar_px):
+            return "cameras kept: too few features match across the photos to check them"
+        if self.agree:
+            return (f"cameras kept: the photos' matches lie {self.epipolar_px:.2f} px (median) from the given "
+                    f"cameras' epipolar lines")
         return (f"cameras refined: {len(self.refined)} of {self.views} views, reprojection "
                 f"{self.reprojection_before_px:.2f} -> {self.reprojection_after_px:.2f} px, median "
                 f"change {self.rotation_change_deg[0]:.2f} deg / {self.centre_change[0]:.3g} units")
@@ -129,10 +143,11 @@ def _frame_back(given: list[np.ndarray], new: list[np.ndarray]):
 
 def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]] = None,
                    cancel: Optional[Callable[[], bool]] = None, *, max_image_size: int = 1600,
-                   min_observations: int = 30, threads: int = 0
+                   min_observations: int = 30, threads: int = 0, only_if_off_px: Optional[float] = None
                    ) -> tuple[Scene, RefinementReport]:
     """A copy of the scene with poses refined against its photos (intrinsics unchanged), the
-    triangulated features as its sparse points, and what changed.
+    triangulated features as its sparse points, and what changed. With only_if_off_px, the scene
+    itself (report.agree) when the given cameras' median epipolar error is within that many pixels.
 
     Raises DelsError when pycolmap is missing, a view has no pixels, or too few features match
     across the photos; errors.Cancelled when cancel() turns True (the scene is never modified)."""
@@ -188,8 +203,14 @@ def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]
                 check()
                 raise DelsError(f"camera refinement failed: {one_line(e)}") from None
             check()
-            out = _adjust(pycolmap, given, scene, view_of, db_path, img_dir, work, token, report,
-                          check, min_observations)
+            epipolar = _epipolar_error(pycolmap, db_path, given)
+            if only_if_off_px is not None and not epipolar > only_if_off_px:   # NaN: nothing matched
+                out = scene, RefinementReport(views=n, kept=scene.names(), epipolar_px=round(epipolar, 4),
+                                              agree=True)
+            else:
+                out = _adjust(pycolmap, given, scene, view_of, db_path, img_dir, work, token, report,
+                              check, min_observations)
+                out[1].epipolar_px = round(epipolar, 4)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     refined_scene, rep = out
@@ -252,6 +273,43 @@ def _given_reconstruction(pycolmap, db_path: str, scene: Scene, files: list[str]
             rec.register_frame(frame.frame_id)
             view_of[im.image_id] = i
         return rec, view_of
+    finally:
+        db.close()
+
+
+def _epipolar_error(pycolmap, db_path: str, rec) -> float:
+    """Median distance (px, symmetric) of the verified feature matches from the epipolar lines
+    that the given cameras (rec, without points) draw: how far the poses are from the pixels,
+    before any triangulation could absorb part of it. NaN when nothing matched."""
+    db = pycolmap.Database.open(db_path)
+    try:
+        pair_ids, geometries = db.read_two_view_geometries()
+        keypoints: dict[int, np.ndarray] = {}
+
+        def points(iid):
+            if iid not in keypoints:
+                keypoints[iid] = np.asarray(db.read_keypoints(iid), dtype=np.float64)[:, :2]
+            return keypoints[iid]
+        dists = []
+        for pid, g in zip(pair_ids, geometries):
+            m = np.asarray(g.inlier_matches).reshape(-1, 2)
+            i1, i2 = pycolmap.pair_id_to_image_pair(pid)
+            if len(m) == 0 or i1 not in rec.images or i2 not in rec.images:
+                continue
+            T1, T2 = (np.vstack([np.asarray(rec.images[i].cam_from_world().matrix()), [0, 0, 0, 1]]) for i in (i1, i2))
+            K1, K2 = (np.asarray(rec.cameras[rec.images[i].camera_id].calibration_matrix()) for i in (i1, i2))
+            rel = T2 @ np.linalg.inv(T1)
+            t = rel[:3, 3]
+            tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+            F = np.linalg.inv(K2).T @ tx @ rel[:3, :3] @ np.linalg.inv(K1)
+            x1 = np.c_[points(i1)[m[:, 0]], np.ones(len(m))]
+            x2 = np.c_[points(i2)[m[:, 1]], np.ones(len(m))]
+            l2, l1 = x1 @ F.T, x2 @ F
+            r = np.abs(np.sum(x2 * l2, axis=1))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                d = 0.5 * (r / np.hypot(l2[:, 0], l2[:, 1]) + r / np.hypot(l1[:, 0], l1[:, 1]))
+            dists.append(d[np.isfinite(d)])
+        return float(np.median(np.concatenate(dists))) if dists and sum(map(len, dists)) else float("nan")
     finally:
         db.close()
 

@@ -11,7 +11,7 @@ import logging
 import os
 import sys
 
-from .config import DelsConfig, FusionOptions, ITERATION_PRESETS, SearchOptions
+from .config import DelsConfig, FusionOptions, ITERATION_PRESETS, REFINE_MODES, SearchOptions
 from .errors import Cancelled, DelsError
 
 
@@ -37,10 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
-    r.add_argument("--refine-cameras", action="store_true",
+    r.add_argument("--refine-cameras", nargs="?", const="on", default="auto", choices=REFINE_MODES,
                    help="re-estimate the poses against the photos first (pycolmap: SIFT, matching, bundle "
-                        "adjustment; for poses from a tracker, a phone or another program); also writes "
-                        "OUT/refined_cameras/")
+                        "adjustment; for poses from a tracker, a phone or another program) and write "
+                        "OUT/refined_cameras/: 'on' (the flag alone), 'auto' (the default: only where the "
+                        "photos' matches lie more than 1 px from the given cameras' epipolar lines) or 'off'")
     r.add_argument("--beta", type=float, default=FusionOptions.beta, help="confidence filter")
     r.add_argument("--threads", type=int, default=0, help="CPU threads (0 = torch default)")
     r.add_argument("--no-fuse", action="store_true", help="skip the multi-view fused cloud")

@@ -57,6 +57,9 @@ class FusionOptions:
     fuse_all: bool = True         # build one multi-view cloud
 
 
+REFINE_MODES = ("off", "auto", "on")
+
+
 @dataclass
 class DelsConfig:
     num_sources: int = 6
@@ -66,8 +69,10 @@ class DelsConfig:
     depth_hint: Optional[float] = None  # initial depth when the model has no sparse points
     refs: Optional[list[str]] = None    # reference image names; None = all
     threads: int = 0              # torch CPU threads (0 = torch default)
-    # re-estimate the poses against the photos first (camera_refinement; needs pycolmap)
-    refine_cameras: bool = False
+    # re-estimate the poses against the photos first (camera_refinement; needs pycolmap): "on";
+    # "auto" only where the photos' feature matches disagree with the given cameras (and skipped
+    # with a warning where pycolmap is missing or the photos do not match); "off"
+    refine_cameras: str = "auto"
     search: SearchOptions = field(default_factory=SearchOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
 

@@ -10,8 +10,8 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from .camera_refinement import refine_cameras
-from .config import DelsConfig
+from .camera_refinement import AUTO_OFF_PX, refine_cameras
+from .config import REFINE_MODES, DelsConfig
 from .errors import DelsError
 from .estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
 from .fusion import fuse_candidates, fuse_views, view_points
@@ -80,12 +80,23 @@ def reconstruct(scene: Scene, config: DelsConfig,
     net = net.to(device).eval()
     opts = config.search
     report = progress or (lambda f, m: None)
-    refinement = None
-    if config.refine_cameras:
+    refinement, refined = None, False
+    mode = config.refine_cameras
+    if mode not in REFINE_MODES:
+        raise DelsError(f"unknown camera refinement '{mode}' ({', '.join(REFINE_MODES)})")
+    if mode != "off":
         # the first tenth of the progress bar; the depth search takes the rest
         outer = report
-        scene, refinement = refine_cameras(scene, progress=lambda f, m: outer(REFINE_SHARE * f, m),
-                                           cancel=cancel, threads=config.threads)
+        try:
+            scene, refinement = refine_cameras(scene, progress=lambda f, m: outer(REFINE_SHARE * f, m),
+                                               cancel=cancel, threads=config.threads,
+                                               only_if_off_px=AUTO_OFF_PX if mode == "auto" else None)
+            refined = not refinement.agree
+        except DelsError as e:
+            if mode == "on":
+                raise
+            # "auto" is a check, not the job: without pycolmap or matching photos the cameras stay
+            log.warning("%s; the given cameras are used", e)
         report = lambda f, m: outer(REFINE_SHARE + (1 - REFINE_SHARE) * f, m)  # noqa: E731
 
     # which views each reference needs; select first so that all inputs are checked before work
@@ -184,4 +195,4 @@ def reconstruct(scene: Scene, config: DelsConfig,
         camera_refinement=refinement.to_dict() if refinement is not None else None,
     )
     return ReconstructionResult(results, fused if fused is not None else PointCloud.empty(), summary,
-                                refined_scene=scene if refinement is not None else None)
+                                refined_scene=scene if refined else None)

@@ -50,7 +50,7 @@ class VIEW3D_PT_dels_reconstruct(_DelsPanel, bpy.types.Panel):
         col.prop(s, "subpartition")
         col.prop(s, "coherent_fusion")
         col.prop(s, "refine_cameras")
-        if s.refine_cameras and not deps.have("pycolmap"):
+        if s.refine_cameras != "OFF" and not deps.have("pycolmap"):
             col.label(text="Refine Cameras needs pycolmap (Preferences > Install dependencies)", icon="ERROR")
         col.prop(s, "beta")
         col.prop(s, "output")

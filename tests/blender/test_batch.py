@@ -33,7 +33,7 @@ def test_batch_refine_cameras_keeps_the_camera_objects(tmp_path):
                        "--refs", "view_001.png", "--no-fuse", "--refine-cameras", *_fast(h.random_weights())])
     assert code == 0
     summ = h.summary(bpy.data.collections["DELS Reconstruction"])
-    assert summ["config"]["refine_cameras"] is True
+    assert summ["config"]["refine_cameras"] == "on"
     rep = summ["camera_refinement"]
     assert len(rep["refined"]) == 6 and rep["reprojection_after_px"] < 1.0
     # the imported cameras, untouched: a second import of the same model has the same poses

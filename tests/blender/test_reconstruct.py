@@ -71,7 +71,9 @@ def test_reconstruct_outputs(tmp_path):
     assert tuple(cfg["search"]["iterations"]) == (1, 1, 3)
     assert cfg["search"]["subpartition"] is True     # the default: refined inside the last partition
     assert cfg["fusion"]["coherent"] is True         # the default: coherent per-view fusion
-    assert cfg["refine_cameras"] is False and summ["camera_refinement"] is None  # the given cameras
+    # the default checks the cameras against the photos; Blender's own cameras agree and are kept
+    assert cfg["refine_cameras"] == "auto"
+    assert summ["camera_refinement"]["agree"] and summ["camera_refinement"]["refined"] == []
     assert cfg["weights"] == h.random_weights()
     assert all(len(summ["sources"][r]) == 2 and r not in summ["sources"][r] for r in refs)
     assert all(summ["resolution"][r] == [56, 40] for r in refs)

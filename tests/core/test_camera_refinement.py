@@ -171,10 +171,11 @@ def test_the_pipeline_refines_first_and_the_depth_gains(tmp_path):
     z = np.load(os.path.join(SAMPLE, "depth_gt.npz"))
     gt = dict(zip([str(n) for n in z["names"]], z["depth"]))[ref]
     net = load_weights(None, "cpu")
-    base = DelsConfig(num_sources=3, device="cpu", refs=[ref], fusion=FusionOptions(fuse_all=False))
+    base = DelsConfig(num_sources=3, device="cpu", refs=[ref], fusion=FusionOptions(fuse_all=False),
+                      refine_cameras="off")
     plain = reconstruct(noisy, base, model=net)
     seen = []
-    refined = reconstruct(noisy, dataclasses.replace(base, refine_cameras=True), model=net,
+    refined = reconstruct(noisy, dataclasses.replace(base, refine_cameras="on"), model=net,
                           progress=lambda f, m: seen.append((f, m)))
     assert plain.summary["camera_refinement"] is None and plain.refined_scene is None
     rep = refined.summary["camera_refinement"]
@@ -231,3 +232,51 @@ def test_turned_cameras_come_back_with_overlap_matching(monkeypatch):
     assert not any("matching 15 pairs" in m for m in messages)
     errs = _relative_errors(refined, truth)
     assert rep.refined == truth.names() and max(errs) < 0.4 and np.median(errs) < 0.2, errs
+
+
+def test_auto_keeps_cameras_that_agree_with_the_photos_and_refines_turned_ones():
+    """only_if_off_px (the pipeline's "auto"): the matches' median distance from the given epipolar
+    lines decides; exact cameras come back untouched, a turned set is refined as with "on"."""
+    truth = _sample()
+    same, rep = refine_cameras(truth, only_if_off_px=camera_refinement.AUTO_OFF_PX)
+    assert rep.agree and rep.refined == [] and rep.kept == truth.names()
+    assert rep.epipolar_px < 0.7 and same is truth and rep.line().startswith("cameras kept")
+    noisy = _turned(truth, 1.0)
+    refined, rep = refine_cameras(noisy, only_if_off_px=camera_refinement.AUTO_OFF_PX)
+    assert not rep.agree and rep.epipolar_px > 3 and rep.refined == truth.names()
+    errs = _relative_errors(refined, truth)
+    assert max(errs) < 0.4, errs
+
+
+def test_the_pipeline_default_checks_the_cameras_and_keeps_good_ones():
+    """DelsConfig's default ("auto") on the sample's exact cameras: checked, kept, nothing written;
+    without pycolmap "auto" goes on with the given cameras where "on" stops with one line."""
+    import builtins
+    from dels_blender.core.config import DelsConfig, FusionOptions
+    from dels_blender.core.pipeline import reconstruct
+    from dels_blender.core.weights_io import load_weights
+
+    truth = _sample()
+    net = load_weights(None, "cpu")
+    cfg = DelsConfig(num_sources=2, device="cpu", refs=[truth.views[1].name], max_size=160,
+                     fusion=FusionOptions(fuse_all=False))
+    assert cfg.refine_cameras == "auto"
+    res = reconstruct(truth, cfg, model=net)
+    rep = res.summary["camera_refinement"]
+    assert rep["agree"] and rep["refined"] == [] and res.refined_scene is None
+    real_import = builtins.__import__
+
+    def no_pycolmap(name, *a, **k):
+        if name == "pycolmap":
+            raise ImportError("No module named 'pycolmap'")
+        return real_import(name, *a, **k)
+    builtins.__import__ = no_pycolmap
+    try:
+        res = reconstruct(truth, cfg, model=net)
+        assert res.summary["camera_refinement"] is None and len(res.views) == 1
+        with pytest.raises(DelsError, match="pycolmap"):
+            reconstruct(truth, dataclasses.replace(cfg, refine_cameras="on"), model=net)
+        with pytest.raises(DelsError, match="unknown camera refinement"):
+            reconstruct(truth, dataclasses.replace(cfg, refine_cameras="sometimes"), model=net)
+    finally:
+        builtins.__import__ = real_import

@@ -94,7 +94,7 @@ def test_refine_cameras_writes_the_refined_model(weights, tmp_path):
             "--refine-cameras")
     assert r.returncode == 0, r.stderr
     s = json.load(open(os.path.join(out, "summary.json")))
-    assert s["config"]["refine_cameras"] is True and len(s["camera_refinement"]["refined"]) == 6
+    assert s["config"]["refine_cameras"] == "on" and len(s["camera_refinement"]["refined"]) == 6
     back = read_colmap(os.path.join(out, "refined_cameras"), os.path.join(sample, "images"))
     assert back.names() == [f"view_{i:03d}.png" for i in range(6)]
 

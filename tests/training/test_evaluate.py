@@ -127,8 +127,8 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
 
     seen = []
 
-    def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=False):
-        seen.append((search.iterations, coherent) + ((True,) if refine_cameras else ()))
+    def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None):
+        seen.append((search.iterations, coherent, refine_cameras))
         return {"ca<2%": 0.5}
 
     claim = tmp_path / "sample_metrics.json"
@@ -136,13 +136,15 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     monkeypatch.setattr(ev, "evaluate_sample", fake_sample)
     monkeypatch.setattr(ev, "SAMPLE_METRICS", str(claim))
     ev.main(["--sample", "--iterations", "fast"])
-    assert seen == [(ITERATION_PRESETS["fast"], True)] and claim.read_text() == "{}"
+    assert seen == [(ITERATION_PRESETS["fast"], True, "auto")] and claim.read_text() == "{}"
     ev.main(["--sample", "--paper-fusion"])
-    assert seen[-1] == (ITERATION_PRESETS["paper"], False) and claim.read_text() == "{}"
+    assert seen[-1] == (ITERATION_PRESETS["paper"], False, "auto") and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras"])
-    assert seen[-1] == (ITERATION_PRESETS["paper"], True, True) and claim.read_text() == "{}"
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "on") and claim.read_text() == "{}"
+    ev.main(["--sample", "--refine-cameras", "off"])
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "off") and claim.read_text() == "{}"
     ev.main(["--sample"])
-    assert seen[-1] == (ITERATION_PRESETS["paper"], True)
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto")
     assert json.loads(claim.read_text())["metrics"] == {"ca<2%": 0.5}
 
 
