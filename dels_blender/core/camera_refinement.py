@@ -164,6 +164,7 @@ def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]
         if cancel is not None and cancel():
             raise Cancelled()
 
+    stage = "Refining cameras" if only_if_off_px is None else "Checking cameras"
     work = tempfile.mkdtemp(prefix="dels_refine_")
     try:
         with CancelWatch(cancel, token), QuietColmap(pycolmap):
@@ -172,7 +173,7 @@ def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]
             files = _stage_images(scene, img_dir)
             db_path = os.path.join(work, "database.db")
             try:
-                report(0.0, f"Refining cameras: features of {n} photos")
+                report(0.0, f"{stage}: features of {n} photos")
                 reader = pycolmap.ImageReaderOptions()
                 reader.camera_model = "PINHOLE"
                 extraction = pycolmap.FeatureExtractionOptions()
@@ -186,10 +187,10 @@ def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]
                 given, view_of = _given_reconstruction(pycolmap, db_path, scene, files)
                 pairs = matching_pairs(scene)
                 if pairs is None:
-                    report(0.35, f"Refining cameras: matching {n * (n - 1) // 2} pairs")
+                    report(0.35, f"{stage}: matching {n * (n - 1) // 2} pairs")
                     pycolmap.match_exhaustive(db_path, cancellation_token=token)
                 else:
-                    report(0.35, f"Refining cameras: matching {len(pairs)} overlapping pairs")
+                    report(0.35, f"{stage}: matching {len(pairs)} overlapping pairs")
                     listing = os.path.join(work, "pairs.txt")
                     with open(listing, "w") as f:
                         f.writelines(f"{files[i]} {files[j]}\n" for i, j in pairs)
@@ -216,7 +217,7 @@ def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]
     refined_scene, rep = out
     rep.seconds = round(time.time() - t0, 3)
     log.info("%s (%.1f s)", rep.line(), rep.seconds)
-    report(1.0, "Refining cameras: done")
+    report(1.0, "Checking cameras: kept" if rep.agree else "Refining cameras: done")
     return refined_scene, rep
 
 

@@ -238,7 +238,10 @@ def test_auto_keeps_cameras_that_agree_with_the_photos_and_refines_turned_ones()
     """only_if_off_px (the pipeline's "auto"): the matches' median distance from the given epipolar
     lines decides; exact cameras come back untouched, a turned set is refined as with "on"."""
     truth = _sample()
-    same, rep = refine_cameras(truth, only_if_off_px=camera_refinement.AUTO_OFF_PX)
+    seen = []
+    same, rep = refine_cameras(truth, only_if_off_px=camera_refinement.AUTO_OFF_PX,
+                               progress=lambda f, m: seen.append(m))
+    assert seen[0].startswith("Checking cameras") and seen[-1] == "Checking cameras: kept", seen
     assert rep.agree and rep.refined == [] and rep.kept == truth.names()
     assert rep.epipolar_px < 0.7 and same is truth and rep.line().startswith("cameras kept")
     noisy = _turned(truth, 1.0)
