@@ -204,7 +204,7 @@ def refine_cameras(scene: Scene, progress: Optional[Callable[[float, str], None]
                 check()
                 raise DelsError(f"camera refinement failed: {one_line(e)}") from None
             check()
-            epipolar = _epipolar_error(pycolmap, db_path, given)
+            epipolar = _epipolar_error(pycolmap, db_path, given, max_image_size)
             if only_if_off_px is not None and not epipolar > only_if_off_px:   # NaN: nothing matched
                 out = scene, RefinementReport(views=n, kept=scene.names(), epipolar_px=round(epipolar, 4),
                                               agree=True)
@@ -278,10 +278,11 @@ def _given_reconstruction(pycolmap, db_path: str, scene: Scene, files: list[str]
         db.close()
 
 
-def _epipolar_error(pycolmap, db_path: str, rec) -> float:
-    """Median distance (px, symmetric) of the verified feature matches from the epipolar lines
-    that the given cameras (rec, without points) draw: how far the poses are from the pixels,
-    before any triangulation could absorb part of it. NaN when nothing matched."""
+def _epipolar_error(pycolmap, db_path: str, rec, max_image_size: int) -> float:
+    """Median distance (symmetric) of the verified feature matches from the epipolar lines that
+    the given cameras (rec, without points) draw: how far the poses are from the pixels, before
+    any triangulation could absorb part of it. In pixels of the images as SIFT saw them (at most
+    max_image_size), where its own noise lives, whatever the photos' size. NaN when nothing matched."""
     db = pycolmap.Database.open(db_path)
     try:
         pair_ids, geometries = db.read_two_view_geometries()
@@ -309,7 +310,8 @@ def _epipolar_error(pycolmap, db_path: str, rec) -> float:
             r = np.abs(np.sum(x2 * l2, axis=1))
             with np.errstate(divide="ignore", invalid="ignore"):
                 d = 0.5 * (r / np.hypot(l2[:, 0], l2[:, 1]) + r / np.hypot(l1[:, 0], l1[:, 1]))
-            dists.append(d[np.isfinite(d)])
+            cam = rec.cameras[rec.images[i1].camera_id]
+            dists.append(d[np.isfinite(d)] * min(1.0, max_image_size / max(cam.width, cam.height)))
         return float(np.median(np.concatenate(dists))) if dists and sum(map(len, dists)) else float("nan")
     finally:
         db.close()

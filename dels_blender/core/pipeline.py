@@ -7,7 +7,6 @@ import time
 import warnings
 from typing import Callable, Optional
 
-import numpy as np
 import torch
 
 from .camera_refinement import AUTO_OFF_PX, refine_cameras

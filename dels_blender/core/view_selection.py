@@ -79,15 +79,23 @@ def _ref_grid(ref: View, depth: float) -> tuple[np.ndarray, np.ndarray]:
     return Xw[:-1], Xw[-1]
 
 
+def _inside_views(views: list[View], X: np.ndarray) -> np.ndarray:
+    """[n, P]: which world points X [P, 3] project in front of and inside each view's image."""
+    R = np.stack([v.R for v in views])
+    t = np.stack([v.t for v in views])
+    K = np.stack([np.asarray(v.K, dtype=np.float64) for v in views])
+    Xc = X[None] @ R.transpose(0, 2, 1) + t[:, None]          # [n, P, 3]
+    uvw = Xc @ K.transpose(0, 2, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]
+    W = np.array([float(w.width) for w in views])[:, None]
+    H = np.array([float(w.height) for w in views])[:, None]
+    return (Xc[..., 2] > 0) & (u >= 0) & (u <= W) & (v >= 0) & (v <= H)
+
+
 def _inside(src: View, X: np.ndarray) -> np.ndarray:
     """Which world points X [P, 3] project in front of and inside the source image."""
-    Xc = X @ src.R.T + src.t
-    z = Xc[:, 2]
-    uvw = Xc @ np.asarray(src.K).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = uvw[:, 0] / uvw[:, 2]
-        v = uvw[:, 1] / uvw[:, 2]
-    return (z > 0) & (u >= 0) & (u <= src.width) & (v >= 0) & (v <= src.height)
+    return _inside_views([src], X)[0]
 
 
 def frustum_overlap(scene: Scene, ref: View) -> np.ndarray:
@@ -96,18 +104,8 @@ def frustum_overlap(scene: Scene, ref: View) -> np.ndarray:
     image features with it, whatever their baseline."""
     depth = _scene_depth(ref, scene)
     X = np.concatenate([_ref_grid(ref, depth * f)[0] for f in (0.5, 1.0, 2.0)])   # [P, 3], equal thirds
-    # _inside for all views at once (pair selection for hundreds of views calls this per view)
-    R = np.stack([v.R for v in scene.views])
-    t = np.stack([v.t for v in scene.views])
-    K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
-    Xc = X[None] @ R.transpose(0, 2, 1) + t[:, None]          # [n, P, 3]
-    uvw = Xc @ K.transpose(0, 2, 1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]
-    W = np.array([float(w.width) for w in scene.views])[:, None]
-    H = np.array([float(w.height) for w in scene.views])[:, None]
-    inside = (Xc[..., 2] > 0) & (u >= 0) & (u <= W) & (v >= 0) & (v <= H)
-    share = inside.mean(axis=1)
+    # all views at once: pair selection for hundreds of views calls this once per view
+    share = _inside_views(scene.views, X).mean(axis=1)
     share[[i for i, w in enumerate(scene.views) if w is ref]] = 0.0
     return share
 

@@ -283,3 +283,14 @@ def test_the_pipeline_default_checks_the_cameras_and_keeps_good_ones():
             reconstruct(truth, dataclasses.replace(cfg, refine_cameras="sometimes"), model=net)
     finally:
         builtins.__import__ = real_import
+
+
+def test_the_check_measures_in_the_pixels_sift_saw():
+    """Photos larger than the extraction size: the epipolar distance is measured at the size SIFT
+    ran at, where its noise lives (here the 320 px sample extracted at 160 px: 0.3 px there, about
+    0.6 px in the photos' pixels), and a half-degree turn still stands out."""
+    truth = _sample()
+    _, rep = refine_cameras(truth, only_if_off_px=camera_refinement.AUTO_OFF_PX, max_image_size=160)
+    assert rep.agree and rep.epipolar_px < 0.45, rep.epipolar_px
+    _, rep = refine_cameras(_turned(truth, 0.5), only_if_off_px=camera_refinement.AUTO_OFF_PX, max_image_size=160)
+    assert not rep.agree and rep.epipolar_px > 1.1, rep.epipolar_px
