@@ -51,8 +51,8 @@ def main(argv=None) -> int:
         return 0
     runs = []
     for _ in range(args.repeat):
-        out = subprocess.run([sys.executable, __file__, "--one", "--scene", args.scene,
-                              "--threads", str(args.threads)] + (["--auto"] if args.auto else []), capture_output=True, text=True, check=True)
+        cmd = [sys.executable, __file__, "--one", "--scene", args.scene, "--threads", str(args.threads)]
+        out = subprocess.run(cmd + (["--auto"] if args.auto else []), capture_output=True, text=True, check=True)
         runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(json.dumps(runs[-1]))
     secs = sorted(r["seconds"] for r in runs)
