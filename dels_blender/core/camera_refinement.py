@@ -243,6 +243,13 @@ def matching_pairs(scene: Scene, max_exhaustive: Optional[int] = None,
     return sorted((int(i), int(j)) for i, j in pairs)
 
 
+def _pose(rec, iid: int) -> np.ndarray:
+    """cam_from_world [4, 4] of image iid of a pycolmap reconstruction."""
+    T = np.eye(4)
+    T[:3, :] = np.asarray(rec.images[iid].cam_from_world().matrix(), dtype=np.float64)
+    return T
+
+
 def _given_reconstruction(pycolmap, db_path: str, scene: Scene, files: list[str]):
     """Put the given K (scaled to the file's size) into the database's cameras, and build the
     reconstruction of the given poses under the database's ids, without points.
@@ -298,7 +305,7 @@ def _epipolar_error(pycolmap, db_path: str, rec, max_image_size: int) -> float:
             i1, i2 = pycolmap.pair_id_to_image_pair(pid)
             if len(m) == 0 or i1 not in rec.images or i2 not in rec.images:
                 continue
-            T1, T2 = (np.vstack([np.asarray(rec.images[i].cam_from_world().matrix()), [0, 0, 0, 1]]) for i in (i1, i2))
+            T1, T2 = _pose(rec, i1), _pose(rec, i2)
             K1, K2 = (np.asarray(rec.cameras[rec.images[i].camera_id].calibration_matrix()) for i in (i1, i2))
             rel = T2 @ np.linalg.inv(T1)
             t = rel[:3, 3]
@@ -443,11 +450,6 @@ def _adjust(pycolmap, given, scene: Scene, view_of: dict, db_path, img_dir, work
     kept_ids = _weak_views(rec, min_observations)
     rec = _bundle(pycolmap, rec, priors, kept_ids, FILTER_PX[1:], report, check, 0.85, 0.15)
 
-    def pose(iid):
-        T = np.eye(4)
-        T[:3, :] = np.asarray(rec.images[iid].cam_from_world().matrix(), dtype=np.float64)
-        return T
-
     after = float(rec.compute_mean_reprojection_error())
     # one similarity per group back to the given cameras; a view in no group of two keeps its pose
     groups = [g for g in _groups(rec, [i for i in rec.images if i not in kept_ids]) if len(g) >= 2]
@@ -459,10 +461,10 @@ def _adjust(pycolmap, given, scene: Scene, view_of: dict, db_path, img_dir, work
     new_T: dict[int, np.ndarray] = {}
     for g in groups:
         given_T = [np.asarray(scene.views[view_of[i]].cam_from_world, dtype=np.float64) for i in g]
-        sc, G, tau = _frame_back(given_T, [pose(i) for i in g])
+        adjusted = [_pose(rec, i) for i in g]
+        sc, G, tau = _frame_back(given_T, adjusted)
         sims.append((sc, G, tau))
-        for i in g:
-            T = pose(i)
+        for i, T in zip(g, adjusted):
             R = T[:3, :3] @ G.T
             new_T[i] = np.eye(4)
             new_T[i][:3, :3], new_T[i][:3, 3] = R, sc * T[:3, 3] - R @ tau

@@ -252,7 +252,7 @@ def test_auto_keeps_cameras_that_agree_with_the_photos_and_refines_turned_ones()
     assert max(errs) < 0.4, errs
 
 
-def test_the_pipeline_default_checks_the_cameras_and_keeps_good_ones():
+def test_the_pipeline_default_checks_the_cameras_and_keeps_good_ones(monkeypatch):
     """DelsConfig's default ("auto") on the sample's exact cameras: checked, kept, nothing written;
     without pycolmap "auto" goes on with the given cameras where "on" stops with one line."""
     import builtins
@@ -274,16 +274,13 @@ def test_the_pipeline_default_checks_the_cameras_and_keeps_good_ones():
         if name == "pycolmap":
             raise ImportError("No module named 'pycolmap'")
         return real_import(name, *a, **k)
-    builtins.__import__ = no_pycolmap
-    try:
-        res = reconstruct(truth, cfg, model=net)
-        assert res.summary["camera_refinement"] is None and len(res.views) == 1
-        with pytest.raises(DelsError, match="pycolmap"):
-            reconstruct(truth, dataclasses.replace(cfg, refine_cameras="on"), model=net)
-        with pytest.raises(DelsError, match="unknown camera refinement"):
-            reconstruct(truth, dataclasses.replace(cfg, refine_cameras="sometimes"), model=net)
-    finally:
-        builtins.__import__ = real_import
+    monkeypatch.setattr(builtins, "__import__", no_pycolmap)
+    res = reconstruct(truth, cfg, model=net)
+    assert res.summary["camera_refinement"] is None and len(res.views) == 1
+    with pytest.raises(DelsError, match="pycolmap"):
+        reconstruct(truth, dataclasses.replace(cfg, refine_cameras="on"), model=net)
+    with pytest.raises(DelsError, match="unknown camera refinement"):
+        reconstruct(truth, dataclasses.replace(cfg, refine_cameras="sometimes"), model=net)
 
 
 def test_the_check_measures_in_the_pixels_sift_saw():
