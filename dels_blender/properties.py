@@ -27,6 +27,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Sub-pixel Refinement", default=True,
         description="Refine each depth inside the last search partition (probability-weighted); "
                     "off: the partition's centre, the paper's estimate")
+    refiner: BoolProperty(
+        name="Learned Refiner", default=True,
+        description="Let the weights' sub-pixel refiner move each depth once more after the search "
+                    "(where the weights have one); off: the search's own estimate")
     coherent_fusion: BoolProperty(
         name="Coherent Fusion", default=True,
         description="Of each view's per-source depths prefer those that agree with their neighbourhood; "
@@ -84,7 +88,7 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             threads=prefs.threads if prefs is not None else 0,
             refine_cameras=self.refine_cameras.lower(),
             search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
-                                 subpartition=self.subpartition),
+                                 subpartition=self.subpartition, refiner=self.refiner),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
                                  coherent=self.coherent_fusion),
         )

@@ -326,6 +326,8 @@ def main(argv=None):
     ap.add_argument("--previews", help="folder for image | depth | ground truth | confidence strips")
     ap.add_argument("--no-subpartition", action="store_true",
                     help="the last partition's centre as the estimate (the paper's), no refinement inside it")
+    ap.add_argument("--no-refiner", action="store_true",
+                    help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,
@@ -337,7 +339,8 @@ def main(argv=None):
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
     args = ap.parse_args(argv)
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
-    search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition)
+    search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition,
+                           refiner=not args.no_refiner)
     model = load_weights(args.weights, "cpu")
     fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion)
     report = {}

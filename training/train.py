@@ -10,7 +10,10 @@ depth, cross-entropy of every DELS iteration against the ground-truth partition 
 formula), no gradient through the previous iteration, levels trained progressively (2, then 2+1,
 then all). C-Net: BCE against |p_gt - p| < γ = 0.6 px on the detached entropy map; it is trained
 beside ER-Net from stage 3 on (its input is detached, so it cannot affect ER-Net), and alone at
-the end (`--cnet-only`), as the paper trains it after ER-Net.
+the end (`--cnet-only`), as the paper trains it after ER-Net. The sub-pixel refiner (our addition,
+architecture v4) is trained last and alone (`--refiner-only`, `--grow-refiner WIDTH` adds it to a file
+without one): the frozen search at the paper's inference iterations, then an L1 loss between the
+refiner's offset and the true match along the line.
 
 The defaults are the recipe of the shipped run (since session 8), so `--minutes N` alone continues
 it unchanged: the references are 160x128 windows of scenes rendered at 1, 1, 2 and 4 times that
@@ -37,8 +40,9 @@ import torch
 import torch.nn.functional as F
 
 from dels_blender.core.config import SearchOptions, parse_iterations
-from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
+from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, level_lines, refiner_offset
 from dels_blender.core.models import DelsNet, ModelConfig
+from dels_blender.core.models.refiner import SAMPLE_STEP, refiner_loss
 from dels_blender.core.search import partition_labels
 from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights
 
@@ -172,8 +176,9 @@ def batch_features(net: DelsNet, batch: dict) -> tuple[ViewFeatures, ViewFeature
     B = batch["ref"].shape[0]
     if batch["src"].shape == batch["ref"].shape:  # one FPN pass for both
         feats = ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0))
-        return (ViewFeatures([[x[:B] for x in p] for p in feats.pyr]),
-                ViewFeatures([[x[B:] for x in p] for p in feats.pyr]))
+        r = feats.refine
+        return (ViewFeatures([[x[:B] for x in p] for p in feats.pyr], None if r is None else r[:B]),
+                ViewFeatures([[x[B:] for x in p] for p in feats.pyr], None if r is None else r[B:]))
     # a cropped reference, whole sources
     return ViewFeatures.compute(net, batch["ref"]), ViewFeatures.compute(net, batch["src"])
 
@@ -214,19 +219,65 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
     return loss, out
 
 
+def refiner_step(net: DelsNet, batch: dict):
+    """One step's refiner loss (not yet backpropagated) and metrics: the search and the features
+    frozen (no gradient), the refiner trained on the search's own level-0 estimates."""
+    B, _, H, W = batch["ref"].shape
+    opts = SearchOptions(refiner=False)  # the paper's inference iterations: the estimates it will refine
+    with torch.no_grad():
+        ref, src = batch_features(net, batch)
+    # the refiner's own features again, with their gradient (the FPN's stay frozen)
+    ref.refine = net.refiner.features(batch["ref"], ref.pyr[0][0])
+    src.refine = net.refiner.features(batch["src"], src.pyr[0][0])
+    with torch.no_grad():
+        lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W),
+                            batch["depth0"], LEVELS)
+        res, _ = estimate_depth(net, ref, src, lines, opts)
+        L = lines[0]
+        gt = batch["depth"]
+        E_gt = L.depth_to_residual(gt.clamp_min(1e-12))
+        target = (E_gt - res.E).float()
+        m = (gt > 0) & batch["visible"] & res.valid & ~res.last_outer & torch.isfinite(target)
+    offset = refiner_offset(net, ref, src, L, res)
+    loss = refiner_loss(offset, torch.nan_to_num(target), m)
+    with torch.no_grad():
+        near = m & (target.abs() < 3.0)
+        n = near.sum().clamp_min(1)
+        out = {"r_loss": float(loss.detach()),
+               "near": float(near.sum() / m.sum().clamp_min(1)),   # share of matches within the reach
+               "epi<q_before": float(((target.abs() < SAMPLE_STEP) & near).sum() / n),
+               "epi<q_after": float((((target - offset).abs() < SAMPLE_STEP) & near).sum() / n)}
+    return loss, out
+
+
 def er_parameter_names(net: DelsNet) -> list[str]:
-    """The parameters opt_er optimises, in its order (everything but the C-Net)."""
-    return [n for n, _ in net.named_parameters() if not n.startswith("cnet.")]
+    """The parameters opt_er optimises, in its order (everything but the C-Net and the refiner)."""
+    return [n for n, _ in net.named_parameters() if not n.startswith(("cnet.", "refiner."))]
 
 
 def grow_detail(net: DelsNet, width: int) -> DelsNet:
     """The same network with a level-0 detail branch of `width` added to the FPN (architecture
     v3). The branch's last convolution is zero, so the grown network computes what `net` did."""
     from dataclasses import replace
-    from dels_blender.core.models import ARCH_VERSION
-    grown = DelsNet(replace(net.cfg, fpn_detail_width=width, version=ARCH_VERSION)).to(next(net.parameters()).device)
+    # version 3 is the first that knows the branch, so older code refuses such a file clearly
+    grown = DelsNet(replace(net.cfg, fpn_detail_width=width, version=max(net.cfg.version, 3))).to(
+        next(net.parameters()).device)
     missing, unexpected = grown.load_state_dict(net.state_dict(), strict=False)
     if unexpected or any(not k.startswith("fpn.detail.") for k in missing):
+        raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
+    return grown
+
+
+def grow_refiner(net: DelsNet, width: int) -> DelsNet:
+    """The same network with a sub-pixel refiner of `width` added (architecture v4); everything
+    else keeps its weights. Until trained the refiner moves estimates by noise, so it is trained
+    (`--refiner-only`) before such a file is used."""
+    from dataclasses import replace
+    torch.manual_seed(0)
+    grown = DelsNet(replace(net.cfg, refiner_width=width, version=max(net.cfg.version, 4))).to(
+        next(net.parameters()).device)
+    missing, unexpected = grown.load_state_dict(net.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("refiner.") for k in missing):
         raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
     return grown
 
@@ -241,7 +292,8 @@ def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) ->
 
 
 def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_path: str = STATE,
-                 grow_detail_width: int = 0):
+                 grow_detail_width: int = 0, grow_refiner_width: int = 0):
+    """-> net, opt_er, opt_c, opt_r (None without a refiner), state."""
     if not fresh and os.path.isfile(weights):
         net = load_weights(weights, device)
     else:
@@ -251,9 +303,14 @@ def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_p
     if grow_detail_width and net.cfg.fpn_detail_width == 0:
         net = grow_detail(net, grow_detail_width)
         print(f"grew a level-0 detail branch of width {grow_detail_width} (architecture v{net.cfg.version})")
-    opt_er = torch.optim.Adam([p for n, p in net.named_parameters() if not n.startswith("cnet.")], lr=lr)
+    if grow_refiner_width and net.refiner is None:
+        net = grow_refiner(net, grow_refiner_width)
+        print(f"grew a sub-pixel refiner of width {grow_refiner_width} (architecture v{net.cfg.version})")
+    er_names = set(er_parameter_names(net))
+    opt_er = torch.optim.Adam([p for n, p in net.named_parameters() if n in er_names], lr=lr)
     opt_c = torch.optim.Adam(net.cnet.parameters(), lr=lr)
-    state = {"step": 0, "cnet_step": 0, "seconds": 0.0, "samples": 0, "next_seed": 0}
+    opt_r = torch.optim.Adam(net.refiner.parameters(), lr=lr) if net.refiner is not None else None
+    state = {"step": 0, "cnet_step": 0, "refiner_step": 0, "seconds": 0.0, "samples": 0, "next_seed": 0}
     if not fresh and os.path.isfile(state_path):
         st = torch.load(state_path, map_location=device, weights_only=True)
         new_names = er_parameter_names(net)
@@ -263,17 +320,20 @@ def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_p
             opt_c.load_state_dict(st["opt_c"])
         except (ValueError, KeyError) as e:  # the parameter set changed (architecture version)
             print(f"optimiser state not reused ({e}); Adam restarts, step counter kept")
+        if opt_r is not None and "opt_r" in st:
+            opt_r.load_state_dict(st["opt_r"])
         state.update({k: st[k] for k in state if k in st})
-        for g in opt_er.param_groups + opt_c.param_groups:
+        for g in opt_er.param_groups + opt_c.param_groups + (opt_r.param_groups if opt_r else []):
             g["lr"] = lr
-    return net, opt_er, opt_c, state
+    return net, opt_er, opt_c, opt_r, state
 
 
-def save_all(net, opt_er, opt_c, state, info: dict, weights: str = BUNDLED, state_path: str = STATE):
+def save_all(net, opt_er, opt_c, state, info: dict, weights: str = BUNDLED, state_path: str = STATE, opt_r=None):
     os.makedirs(os.path.dirname(os.path.abspath(state_path)), exist_ok=True)
     save_weights(net, weights, info)
     tmp = state_path + ".tmp"
-    torch.save({"opt_er": opt_er.state_dict(), "opt_c": opt_c.state_dict(), **state}, tmp)
+    extra = {"opt_r": opt_r.state_dict()} if opt_r is not None else {}
+    torch.save({"opt_er": opt_er.state_dict(), "opt_c": opt_c.state_dict(), **extra, **state}, tmp)
     os.replace(tmp, state_path)
 
 
@@ -305,6 +365,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--fresh", action="store_true", help="start from random weights")
     ap.add_argument("--cnet-only", action="store_true", help="freeze ER-Net, train C-Net alone")
+    ap.add_argument("--refiner-only", action="store_true",
+                    help="freeze the search's networks, train the sub-pixel refiner alone on the estimates of the "
+                         "paper's inference iterations (2,2,4; --iterations does not apply)")
+    ap.add_argument("--grow-refiner", type=int, default=0, metavar="WIDTH",
+                    help="add the sub-pixel refiner (architecture v4) to weights that lack it")
     ap.add_argument("--save-every", type=int, default=100)
     ap.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                     help="also keep the weights every N steps of this run, as SNAPSHOTS/stepS.safetensors, for "
@@ -327,12 +392,18 @@ def main(argv=None):
                           ("cpu" if args.device == "auto" else args.device))
     if args.threads:
         torch.set_num_threads(args.threads)
-    net, opt_er, opt_c, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state,
-                                             args.grow_detail)
-    # --cnet-only: the ER-Net frozen means its BatchNorm statistics too (train mode would move the
-    # FPN's running statistics, so the shipped features would change under a C-Net-only run)
-    net.train(not args.cnet_only)
-    net.cnet.train()
+    net, opt_er, opt_c, opt_r, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state,
+                                                    args.grow_detail, args.grow_refiner)
+    if args.refiner_only and opt_r is None:
+        print("--refiner-only needs weights with a refiner: add one with --grow-refiner WIDTH", file=sys.stderr)
+        return 2
+    # --cnet-only / --refiner-only: the ER-Net frozen means its BatchNorm statistics too (train mode
+    # would move the FPN's running statistics, so the shipped features would change)
+    frozen_er = args.cnet_only or args.refiner_only
+    net.train(not frozen_er)
+    net.cnet.train(not args.refiner_only)
+    if net.refiner is not None:
+        net.refiner.train(args.refiner_only)
     opts = SearchOptions(iterations=args.iterations)
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     scales = tuple(int(x) for x in args.render_scales.split(","))
@@ -355,13 +426,18 @@ def main(argv=None):
                 break
             t0 = time.time()
             step = state["step"]
-            levels = stage_levels(step) if not args.cnet_only else LEVELS
-            train_er = not args.cnet_only
-            train_c = levels[-1] == 0
+            levels = stage_levels(step) if not frozen_er else LEVELS
+            train_er = not frozen_er
+            train_c = levels[-1] == 0 and not args.refiner_only
             batch = make_batch(pool.pairs(args.batch, rng), device)
-            loss, m = train_step(net, batch, opts, levels, train_er, train_c)
+            if args.refiner_only:
+                loss, m = refiner_step(net, batch)
+            else:
+                loss, m = train_step(net, batch, opts, levels, train_er, train_c)
             opt_er.zero_grad(set_to_none=True)
             opt_c.zero_grad(set_to_none=True)
+            if opt_r is not None:
+                opt_r.zero_grad(set_to_none=True)
             if loss.requires_grad:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -369,6 +445,8 @@ def main(argv=None):
                     opt_er.step()
                 if train_c:
                     opt_c.step()
+                if args.refiner_only:
+                    opt_r.step()
             if done % args.refresh_every == 0:
                 pool.refresh(args.refresh_scenes, rng)
             state["next_seed"] = pool.next_seed
@@ -376,30 +454,37 @@ def main(argv=None):
                 state["step"] += 1
             if train_c:
                 state["cnet_step"] += 1
+            if args.refiner_only:
+                state["refiner_step"] += 1
             state["samples"] += args.batch
             dt = time.time() - t0
             state["seconds"] += dt
             done += 1
-            m.update(step=state["step"], cnet_step=state["cnet_step"], levels=list(levels), sec=round(dt, 2))
+            m.update(step=state["step"], cnet_step=state["cnet_step"], refiner_step=state["refiner_step"],
+                     levels=list(levels), sec=round(dt, 2))
             hist.append(m)
             if done % 10 == 0:
-                keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%"]
+                keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%", "r_loss", "near", "epi<q_before",
+                        "epi<q_after"]
                 avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
                        if any(k in h for h in hist[-10:])}
-                line = dict(step=state["step"], cnet_step=state["cnet_step"], levels=list(levels),
+                line = dict(step=state["step"], cnet_step=state["cnet_step"], refiner_step=state["refiner_step"],
+                            levels=list(levels),
                             sec_per_step=round(float(np.mean([h["sec"] for h in hist[-10:]])), 2),
                             hours=round(state["seconds"] / 3600, 3), **avg)
                 print(json.dumps(line), flush=True)
                 with open(args.log, "a") as f:
                     f.write(json.dumps(line) + "\n")
             if done % args.save_every == 0:
-                save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
+                save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state, opt_r)
             if args.snapshot_every and done % args.snapshot_every == 0:
                 os.makedirs(args.snapshots, exist_ok=True)
-                snapshot = os.path.join(args.snapshots, f"step{state['step']}.safetensors")
+                # a refiner-only run keeps the ER-Net's step: its snapshots are told apart by the refiner's
+                name = f"step{state['step']}" + (f"_refiner{state['refiner_step']}" if args.refiner_only else "")
+                snapshot = os.path.join(args.snapshots, name + ".safetensors")
                 save_weights(net, snapshot, _info(state, device))
     pool.close()
-    save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state)
+    save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state, opt_r)
     print(f"saved step {state['step']} ({state['seconds'] / 3600:.2f} h of training in all)")
 
 
@@ -436,7 +521,8 @@ class _StopRequest:
 
 
 def _info(state: dict, device) -> dict:
-    return {"er_steps": state["step"], "cnet_steps": state["cnet_step"], "samples": state["samples"],
+    return {"er_steps": state["step"], "cnet_steps": state["cnet_step"], "refiner_steps": state["refiner_step"],
+            "samples": state["samples"],
             "train_hours": round(state["seconds"] / 3600, 3), "device_last": str(device),
             "data": "training.synth (procedural scenes)"}
 

@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--iterations", default="paper", choices=sorted(ITERATION_PRESETS))
     r.add_argument("--no-subpartition", action="store_true",
                    help="report the last partition's centre (the paper's estimate) instead of refining inside it")
+    r.add_argument("--no-refiner", action="store_true",
+                   help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
     r.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
@@ -82,7 +84,7 @@ def run_reconstruct(args) -> int:
                      refs=[s.strip() for s in args.refs.split(",") if s.strip()] if args.refs else None,
                      threads=args.threads, refine_cameras=args.refine_cameras,
                      search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations],
-                                         subpartition=not args.no_subpartition),
+                                         subpartition=not args.no_subpartition, refiner=not args.no_refiner),
                      fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
                                           coherent=not args.paper_fusion))
     progress, close = _progress_bar(args.quiet)

@@ -7,7 +7,7 @@ from typing import Optional
 
 @dataclass
 class SearchOptions:
-    """DELS search parameters (the paper's, and one addition: `subpartition`)."""
+    """DELS search parameters (the paper's, and two additions: `subpartition`, `refiner`)."""
 
     k: int = 12                                  # partitions: inner 1..k-2, outer 0 and k-1
     iterations: tuple[int, int, int] = (2, 2, 4)  # I_0, I_1, I_2 (full, half, quarter)
@@ -16,6 +16,9 @@ class SearchOptions:
     # the final estimate moves from the last chosen partition's centre (the paper's Eq. 5) to the
     # probability-weighted mean of it and its neighbours: +0.9 ca<2 % on the validation split
     subpartition: bool = True
+    # then the weights' sub-pixel refiner, where the file has one (architecture v4), moves it once
+    # more by up to ±3 px at 0.25 px steps (models/refiner.py)
+    refiner: bool = True
 
 
 ITERATION_PRESETS = {

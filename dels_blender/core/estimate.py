@@ -1,5 +1,6 @@
 """One reference + one source -> depth, confidence, ΔD: epipolar lines per level, DELS search with
-ER-Net as its classifier, C-Net on the entropy map. Shared by the pipeline and by training."""
+ER-Net as its classifier, the sub-pixel refiner where the weights have one, C-Net on the entropy
+map. Shared by the pipeline and by training."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -10,22 +11,25 @@ import torch
 from .config import SearchOptions
 from .geometry import EpipolarLines, epipolar_lines, relative_pose, scale_intrinsics
 from .models import DelsNet, ERNet
-from .search import SearchResult, dels_search
+from .search import SearchResult, dels_search, finish
 
 LEVELS = (2, 1, 0)
 
 
 @dataclass
 class ViewFeatures:
-    """FPN features of one view, with each level's U-Net pyramid: pyr[j] = [f, f/2, f/4]."""
+    """FPN features of one view, with each level's U-Net pyramid: pyr[j] = [f, f/2, f/4]; and the
+    sub-pixel refiner's features (None without a refiner)."""
 
     pyr: list[list[torch.Tensor]]
+    refine: Optional[torch.Tensor] = None
 
     @staticmethod
     def compute(net: DelsNet, image: torch.Tensor) -> "ViewFeatures":
         """image [B, 3, H, W] float in [0, 1]."""
-        feats = net.fpn(image)
-        return ViewFeatures([ERNet.pyramid(f) for f in feats])
+        pyr = [ERNet.pyramid(f) for f in net.fpn(image)]
+        refine = net.refiner.features(image, pyr[0][0]) if net.refiner is not None else None
+        return ViewFeatures(pyr, refine)
 
 
 def level_lines(K_ref: torch.Tensor, K_src: torch.Tensor, cam_ref: torch.Tensor, cam_src: torch.Tensor,
@@ -59,6 +63,21 @@ def confidence(net: DelsNet, result: SearchResult) -> torch.Tensor:
     return net.cnet(result.entropy.unsqueeze(1))[:, 0]
 
 
+def refiner_offset(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, L0: EpipolarLines,
+                   res: SearchResult) -> torch.Tensor:
+    """The refiner's offset [B, H, W] (px along the line) of the level-0 estimate res.E."""
+    return net.refiner(ref.refine, src.refine, L0.residual_to_point(res.E), L0.dir)[0]
+
+
+@torch.no_grad()
+def refine(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, L0: EpipolarLines, res: SearchResult) -> SearchResult:
+    """The search's result with its level-0 estimate moved by the refiner, where the search ended
+    inside the line (an outer last choice has no match to refine)."""
+    off = refiner_offset(net, ref, src, L0, res)
+    E = torch.where(res.valid & ~res.last_outer, L0.clamp_residual(res.E + off.to(res.E.dtype)), res.E)
+    return finish(L0, 0, E, res.delta, res.entropy, res.last_outer, res.records)
+
+
 def estimate_depth(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, lines: Sequence[EpipolarLines],
                    opts: SearchOptions, levels: Sequence[int] = LEVELS, record: bool = False,
                    cancel: Optional[Callable[[], bool]] = None,
@@ -66,4 +85,6 @@ def estimate_depth(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, lines: Se
     """-> (SearchResult, confidence [B, H, W])."""
     res = dels_search(network_classifier(net, ref, src), lines, opts, levels=levels, record=record,
                       cancel=cancel, on_iteration=on_iteration)
+    if opts.refiner and net.refiner is not None and levels[-1] == 0:
+        res = refine(net, ref, src, lines[0], res)
     return res, confidence(net, res)

@@ -156,15 +156,22 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
     with torch.no_grad():
         if opts.subpartition:
             E = torch.where(last_outer, E, L.clamp_residual(E + sub))
-        depth = L.residual_to_depth(E)
-        # ΔD of the final partition: the width it was chosen at, not the halved next one
-        ddepth = L.depth_interval(E, delta_last)
-        # an estimate pinned at an end of the line (depth 0 or infinity) walked off it: no match
-        inside = (E - L.E_lo > 0.5 * delta_last) & (L.E_hi - E > 0.5 * delta_last)
-        valid = L.valid & torch.isfinite(depth) & (depth > 0) & inside
-        depth = torch.where(valid, depth, torch.zeros_like(depth))
         ent = torch.where(last_outer, torch.full_like(ent_sum, max_entropy * len(levels)), ent_sum)
-    return SearchResult(levels[-1], E, delta_last, depth, ddepth, ent, last_outer, valid, records)
+    return finish(L, levels[-1], E, delta_last, ent, last_outer, records)
+
+
+@torch.no_grad()
+def finish(L: EpipolarLines, level: int, E: torch.Tensor, delta_last: torch.Tensor, entropy: torch.Tensor,
+           last_outer: torch.Tensor, records: Optional[list] = None) -> SearchResult:
+    """The result for final residuals E on lines L: depth, ΔD and validity follow from E."""
+    depth = L.residual_to_depth(E)
+    # ΔD of the final partition: the width it was chosen at, not the halved next one
+    ddepth = L.depth_interval(E, delta_last)
+    # an estimate pinned at an end of the line (depth 0 or infinity) walked off it: no match
+    inside = (E - L.E_lo > 0.5 * delta_last) & (L.E_hi - E > 0.5 * delta_last)
+    valid = L.valid & torch.isfinite(depth) & (depth > 0) & inside
+    depth = torch.where(valid, depth, torch.zeros_like(depth))
+    return SearchResult(level, E, delta_last, depth, ddepth, entropy, last_outer, valid, records or [])
 
 
 def oracle_classifier(gt_depth: Sequence[Optional[torch.Tensor]], k: int) -> Classifier:

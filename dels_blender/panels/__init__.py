@@ -48,6 +48,7 @@ class VIEW3D_PT_dels_reconstruct(_DelsPanel, bpy.types.Panel):
         col.prop(s, "max_size")
         col.prop(s, "iterations")
         col.prop(s, "subpartition")
+        col.prop(s, "refiner")
         col.prop(s, "coherent_fusion")
         col.prop(s, "refine_cameras")
         if s.refine_cameras != "OFF" and not deps.have("pycolmap"):

@@ -54,12 +54,13 @@ def test_batch_main_in_process(tmp_path):
     blend, ply = str(tmp_path / "out" / "r.blend"), str(tmp_path / "out" / "r.ply")
     code = batch.main(["--colmap", d["sparse"], "--images", d["images"],
                        "--refs", "view_000.png,view_002", "--blend", blend, "--ply", ply,
-                       "--output", "both", "--no-subpartition", "--paper-fusion", *_fast(h.random_weights())])
+                       "--output", "both", "--no-subpartition", "--no-refiner", "--paper-fusion", *_fast(h.random_weights())])
     assert code == 0
     coll = bpy.data.collections["DELS Reconstruction"]
     summ = h.summary(coll)
     assert summ["refs"] == ["view_000", "view_002"]
     assert summ["config"]["search"]["subpartition"] is False
+    assert summ["config"]["search"]["refiner"] is False
     assert summ["config"]["fusion"]["coherent"] is False
     n, head = _ply_vertex_count(ply)
     # the .ply holds the fused cloud when there is one, else all the per-view points

@@ -70,6 +70,7 @@ def test_reconstruct_outputs(tmp_path):
     assert cfg["device"] == "cpu" and cfg["threads"] == 1 and summ["device"] == "cpu"
     assert tuple(cfg["search"]["iterations"]) == (1, 1, 3)
     assert cfg["search"]["subpartition"] is True     # the default: refined inside the last partition
+    assert cfg["search"]["refiner"] is True          # the default: the weights' refiner, where they have one
     assert cfg["fusion"]["coherent"] is True         # the default: coherent per-view fusion
     # the default checks the cameras against the photos; Blender's own cameras agree and are kept
     assert cfg["refine_cameras"] == "auto"

@@ -67,12 +67,12 @@ def test_refs_option_limits_the_references(scene_dir, weights, tmp_path):
     assert os.listdir(os.path.join(out, "depth")) == [os.path.splitext(names[1])[0] + ".npy"]
 
 
-def test_no_subpartition_and_paper_fusion_reach_the_job(scene_dir, weights, tmp_path):
-    """--no-subpartition reaches the search, --paper-fusion the per-view fusion (the summary records
-    the configuration the job ran)."""
+def test_no_subpartition_no_refiner_and_paper_fusion_reach_the_job(scene_dir, weights, tmp_path):
+    """--no-subpartition and --no-refiner reach the search, --paper-fusion the per-view fusion (the
+    summary records the configuration the job ran)."""
     names = sorted(os.listdir(os.path.join(scene_dir, "images")))
     search, fusion = {}, {}
-    for flag in ((), ("--no-subpartition",), ("--paper-fusion",)):
+    for flag in ((), ("--no-subpartition",), ("--no-refiner",), ("--paper-fusion",)):
         out = str(tmp_path / f"out{'_'.join(flag)}")
         r = cli("--colmap", os.path.join(scene_dir, "sparse"), "--images", os.path.join(scene_dir, "images"),
                 "--out", out, "--refs", names[0], "--num-sources", "1", "--weights", weights, "--no-fuse", *flag)
@@ -82,6 +82,8 @@ def test_no_subpartition_and_paper_fusion_reach_the_job(scene_dir, weights, tmp_
     assert search[()]["subpartition"] is True and search[("--no-subpartition",)]["subpartition"] is False
     assert fusion[()]["coherent"] is True and fusion[("--paper-fusion",)]["coherent"] is False
     assert search[("--paper-fusion",)]["subpartition"] is True
+    assert search[()]["refiner"] is True and search[("--no-refiner",)]["refiner"] is False
+    assert search[("--no-refiner",)]["subpartition"] is True
 
 
 def test_refine_cameras_writes_the_refined_model(weights, tmp_path):

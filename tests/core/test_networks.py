@@ -161,3 +161,68 @@ def test_weights_round_trip_and_bad_files(tmp_path):
     save_file(tensors, q, metadata={"format": "dels-mvs-weights", "config": json.dumps(ModelConfig().to_dict())})
     with pytest.raises(DelsError, match="does not match"):
         load_weights(q)
+
+
+def _run_refined(net, opts, W=64, H=48):
+    torch.manual_seed(1)
+    img = torch.rand(2, 3, H, W)
+    K, Tr, Ts = _pair(W, H)
+    f = ViewFeatures.compute(net, img)
+    ref = ViewFeatures([[x[:1] for x in p] for p in f.pyr], f.refine[:1])
+    src = ViewFeatures([[x[1:] for x in p] for p in f.pyr], f.refine[1:])
+    lines = level_lines(K, K, Tr, Ts, (H, W), torch.tensor([4.0], dtype=torch.float64))
+    with torch.no_grad():
+        return estimate_depth(net, ref, src, lines, opts)
+
+
+def test_the_refiner_moves_only_inner_estimates_within_its_reach(tmp_path):
+    from dels_blender.core.models.refiner import REACH
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig(refiner_width=8)).eval()
+    # a file with a refiner is version 4 and comes back with it
+    p = str(tmp_path / "w.safetensors")
+    save_weights(net, p)
+    back = load_weights(p)
+    assert back.cfg.version == 4 and back.cfg.refiner_width == 8 and back.refiner is not None
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, back.state_dict()[k]), k
+    off, _ = _run_refined(net, SearchOptions(refiner=False))
+    on, _ = _run_refined(net, SearchOptions())
+    moved = (on.E - off.E).abs()
+    inner = off.valid & ~off.last_outer
+    assert moved[inner].max() <= REACH + 1e-6 and (moved[inner] > 0).float().mean() > 0.5
+    assert torch.equal(on.E[~inner], off.E[~inner])
+    # depth and ΔD follow the moved estimate on the same lines
+    assert not torch.equal(on.depth[inner & on.valid], off.depth[inner & on.valid])
+    # without the switch the search is the network's without a refiner
+    plain = DelsNet(ModelConfig()).eval()
+    plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("refiner.")})
+    same, _ = _run(plain)
+    assert torch.equal(same.E, off.E)
+
+
+def test_the_refiner_finds_a_shift_it_can_see():
+    """Its correlation prior alone (untrained) locates a known sub-pixel shift of a textured image
+    better than the estimate it was handed."""
+    from dels_blender.core.models.refiner import SubpixelRefiner
+    torch.manual_seed(0)
+    ref_f = torch.nn.functional.normalize(torch.randn(1, 16, 32, 48), dim=1)
+    ref_f = torch.nn.functional.avg_pool2d(ref_f, 3, 1, 1)   # smooth, so bilinear samples vary gently
+    ref_f = torch.nn.functional.normalize(ref_f, dim=1)
+    shift = 1.25                                              # the source is the reference moved right
+    grid_x = (torch.arange(48) + 0.5 - shift) / 48 * 2 - 1
+    grid_y = (torch.arange(32) + 0.5) / 32 * 2 - 1
+    g = torch.stack(torch.meshgrid(grid_y, grid_x, indexing="ij")[::-1], -1)[None]
+    src_f = torch.nn.functional.grid_sample(ref_f, g, align_corners=False, padding_mode="border")
+    ys, xs = torch.meshgrid(torch.arange(32) + 0.5, torch.arange(48) + 0.5, indexing="ij")
+    center = torch.stack([xs, ys])[None]                      # handed the estimate "no shift"
+    direction = torch.zeros_like(center)
+    direction[:, 0] = 1.0
+    r = SubpixelRefiner(fpn_ch=8, width=8, feat_ch=16)
+    with torch.no_grad():
+        r.head.weight.zero_()
+        r.head.bias.zero_()
+        r.prior_gain.fill_(40.0)
+        off, _ = r(ref_f, src_f, center, direction)
+    inner = off[0, 4:-4, 8:-8]
+    assert (inner - shift).abs().median() < 0.3       # handed: 1.25 px off

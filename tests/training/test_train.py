@@ -158,3 +158,32 @@ def test_the_defaults_are_the_model_cards_resume_recipe():
     resume = vars(train.build_parser().parse_args(shlex.split(line)))
     defaults = vars(train.build_parser().parse_args(["--minutes", str(resume["minutes"])]))
     assert resume == defaults
+
+
+def test_refiner_only_grows_and_trains_the_refiner_alone(tmp_path, capsys):
+    """--grow-refiner adds the sub-pixel refiner (architecture v4) and --refiner-only trains it and
+    nothing else, BatchNorm running statistics included; its optimiser state resumes."""
+    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
+    common = ["--batch", "2", "--width", "64", "--height", "48", "--views", "2", "--pool", "2",
+              "--render-scales", "1", "--weights", w, "--state", st, "--log", log]
+    train.main(["--fresh", "--steps", "1"] + common)
+    assert train.main(["--refiner-only", "--steps", "1"] + common) == 2      # no refiner to train
+    assert "--grow-refiner" in capsys.readouterr().err
+    a = load_weights(w).state_dict()
+    train.main(["--refiner-only", "--grow-refiner", "8", "--steps", "3"] + common)
+    net = load_weights(w)
+    assert net.cfg.version == 4 and net.cfg.refiner_width == 8
+    b = net.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a), "a frozen part moved"
+    assert weights_info(w)["refiner_steps"] == 3 and weights_info(w)["er_steps"] == 1
+    s = torch.load(st, weights_only=True)
+    assert "opt_r" in s and s["refiner_step"] == 3
+    train.main(["--refiner-only", "--steps", "10"] + common)   # 10 steps: one log line
+    c = load_weights(w).state_dict()
+    assert any(not torch.equal(b[k], c[k]) for k in b if k.startswith("refiner.")), "resumed run did not train"
+    last = json.loads(open(log).read().splitlines()[-1])
+    assert last["refiner_step"] == 13 and "r_loss" in last and "epi<q_after" in last
+    # training the ER-Net afterwards leaves the refiner alone
+    train.main(["--steps", "1"] + common)
+    d = load_weights(w).state_dict()
+    assert all(torch.equal(c[k], d[k]) for k in c if k.startswith("refiner."))

@@ -9,9 +9,12 @@ import torch.nn as nn
 from .cnet import CNet
 from .ernet import ERNet, sample_along_line
 from .fpn import FeaturePyramid
+from .refiner import SubpixelRefiner
 
-ARCH_VERSION = 3  # 2: correlation-profile skip to the partition logits; 3: level-0 detail branch in the FPN
-READABLE_VERSIONS = (2, 3)  # a version-2 file is a version-3 network without the detail branch
+# 2: correlation-profile skip to the partition logits; 3: level-0 detail branch in the FPN;
+# 4: the sub-pixel refiner after the search
+ARCH_VERSION = 4
+READABLE_VERSIONS = (2, 3, 4)  # an older file is a version-4 network without the parts it predates
 
 
 @dataclass
@@ -24,6 +27,7 @@ class ModelConfig:
     ernet_groups: tuple[int, int, int] = (4, 8, 8)
     cnet_width: int = 16
     fpn_detail_width: int = 0    # level-0 detail branch width; 0 = none (the shipped model, same as v2)
+    refiner_width: int = 0       # sub-pixel refiner width; 0 = none (files before version 4)
     version: int = ARCH_VERSION
 
     def to_dict(self) -> dict:
@@ -38,11 +42,13 @@ class ModelConfig:
         return ModelConfig(k=int(d["k"]), feature_widths=tuple(d["feature_widths"]),
                            ernet_widths=tuple(tuple(w) for w in d["ernet_widths"]),
                            ernet_groups=tuple(d["ernet_groups"]), cnet_width=int(d["cnet_width"]),
-                           fpn_detail_width=int(d.get("fpn_detail_width", 0)), version=int(d["version"]))
+                           fpn_detail_width=int(d.get("fpn_detail_width", 0)),
+                           refiner_width=int(d.get("refiner_width", 0)), version=int(d["version"]))
 
 
 class DelsNet(nn.Module):
-    """Holds fpn, ernets[j] for levels j = 0 (full), 1 (half), 2 (quarter), and cnet."""
+    """Holds fpn, ernets[j] for levels j = 0 (full), 1 (half), 2 (quarter), cnet, and refiner
+    (None without one)."""
 
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
@@ -52,6 +58,8 @@ class DelsNet(nn.Module):
         self.ernets = nn.ModuleList([
             ERNet(c.feature_widths[j], c.k, c.ernet_widths[j], c.ernet_groups[j]) for j in range(3)])
         self.cnet = CNet(c.cnet_width)
+        self.refiner = (SubpixelRefiner(c.feature_widths[0], c.refiner_width)
+                        if c.refiner_width else None)
 
 
-__all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]
+__all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "SubpixelRefiner", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]
