@@ -53,6 +53,22 @@ def image_tensor(view: View, device) -> torch.Tensor:
     return torch.from_numpy(view.image).to(device).permute(2, 0, 1)[None].float() / 255.0
 
 
+def _views_used(scene: Scene, refs: list[str], num_sources: int) -> Scene:
+    """The scene cut down to the references and the sources the given cameras choose for them
+    (pairs kept where both ends are in it). Warnings of the selection are left to the plan, which
+    selects again on the cameras the job then uses."""
+    keep = set(refs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for r in refs:
+            keep.update(select_sources(scene, r, num_sources))
+    if len(keep) == len(scene.views):
+        return scene
+    pairs = None if scene.pairs is None else {
+        r: [s for s in ss if s in keep] for r, ss in scene.pairs.items() if r in keep}
+    return Scene([v for v in scene.views if v.name in keep], pairs)
+
+
 def reconstruct(scene: Scene, config: DelsConfig,
                 progress: Optional[Callable[[float, str], None]] = None,
                 cancel: Optional[Callable[[], bool]] = None,
@@ -84,6 +100,11 @@ def reconstruct(scene: Scene, config: DelsConfig,
     if mode not in REFINE_MODES:
         raise DelsError(f"unknown camera refinement '{mode}' ({', '.join(REFINE_MODES)})")
     if mode != "off":
+        if config.refs:
+            # only the views this job uses are checked and refined: a few references out of
+            # hundreds of photos should not wait for all of them. At least two sources each:
+            # COLMAP's triangulation skips tracks of two views, so a lone pair gives no points
+            scene = _views_used(scene, refs, max(config.num_sources, 2))
         # the first tenth of the progress bar; the depth search takes the rest
         outer = report
         try:

@@ -35,7 +35,8 @@ def test_batch_refine_cameras_keeps_the_camera_objects(tmp_path):
     summ = h.summary(bpy.data.collections["DELS Reconstruction"])
     assert summ["config"]["refine_cameras"] == "on"
     rep = summ["camera_refinement"]
-    assert len(rep["refined"]) == 6 and rep["reprojection_after_px"] < 1.0
+    # the views the job uses: the reference with (at least) two sources
+    assert len(rep["refined"]) == 3 and "view_001" in rep["refined"] and rep["reprojection_after_px"] < 1.0
     # the imported cameras, untouched: a second import of the same model has the same poses
     poses = {o.name: [list(r) for r in o.matrix_world] for o in bpy.data.objects if o.type == "CAMERA"}
     h.fresh()

@@ -180,7 +180,11 @@ def test_the_pipeline_refines_first_and_the_depth_gains(tmp_path):
                           progress=lambda f, m: seen.append((f, m)))
     assert plain.summary["camera_refinement"] is None and plain.refined_scene is None
     rep = refined.summary["camera_refinement"]
-    assert len(rep["refined"]) == 6 and rep["reprojection_after_px"] < rep["reprojection_before_px"]
+    # with refs given, only the views the job uses are refined: the reference and its 3 sources
+    used = {ref, *refined.views[0].sources}
+    assert rep["views"] == 4 and set(rep["refined"]) == used, rep
+    assert {v.name for v in refined.refined_scene.views} == used
+    assert rep["reprojection_after_px"] < rep["reprojection_before_px"]
     exact = _ca2(reconstruct(truth, base, model=net).views[0].depth, gt)
     got, lost = _ca2(refined.views[0].depth, gt), _ca2(plain.views[0].depth, gt)
     assert got > lost + 0.2 and got > exact - 0.05, (got, lost, exact)
@@ -194,6 +198,9 @@ def test_the_pipeline_refines_first_and_the_depth_gains(tmp_path):
     for v in refined.refined_scene.views:
         np.testing.assert_allclose(back.view(v.name).cam_from_world, v.cam_from_world, atol=1e-9)
     assert not os.path.exists(str(tmp_path / "out_plain" / "refined_cameras"))
+    # without refs every view is a reference, and every view is refined
+    every = reconstruct(noisy, dataclasses.replace(base, refs=None, max_size=160, refine_cameras="on"), model=net)
+    assert len(every.summary["camera_refinement"]["refined"]) == 6
 
 
 def _corridor(n, spacing=0.5, wall=5.0):

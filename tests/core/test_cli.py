@@ -96,9 +96,12 @@ def test_refine_cameras_writes_the_refined_model(weights, tmp_path):
             "--refine-cameras")
     assert r.returncode == 0, r.stderr
     s = json.load(open(os.path.join(out, "summary.json")))
-    assert s["config"]["refine_cameras"] == "on" and len(s["camera_refinement"]["refined"]) == 6
+    # with --refs only the views the job uses are refined: the reference and its two best sources
+    # (two at least, even for one source: COLMAP triangulates no track of two views alone)
+    assert s["config"]["refine_cameras"] == "on" and len(s["camera_refinement"]["refined"]) == 3
     back = read_colmap(os.path.join(out, "refined_cameras"), os.path.join(sample, "images"))
-    assert back.names() == [f"view_{i:03d}.png" for i in range(6)]
+    assert "view_001.png" in back.names() and len(back.names()) == 3
+    assert set(s["sources"]["view_001.png"]) < set(back.names())
 
 
 def _bad(r, text):
