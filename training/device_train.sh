@@ -18,6 +18,7 @@ BATCH=${BATCH:-16}
 WORKERS=${WORKERS:-$(( $(nproc) - 2 ))}
 DEVICE=${DEVICE:-cuda}   # DEVICE=cpu POOL=4 MINUTES=0.2 BATCH=1 WORKERS=1: a smoke test of this script anywhere
 POOL=${POOL:-64}
+EXTRA=${EXTRA:-}         # more training flags, e.g. EXTRA=--refiner-only trains the sub-pixel refiner alone
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true
 python3 - <<'EOF'
 import numpy, torch, skimage
@@ -34,7 +35,7 @@ cp training/checkpoint/train_state.pt "$S"
 # the shipped recipe (the parser's defaults) on CUDA, with a larger batch and the pool refreshed
 # as fast as the workers render
 python3 -m training.train --minutes "$MINUTES" --device "$DEVICE" --batch "$BATCH" --workers "$WORKERS" --pool "$POOL" \
-    --refresh-every 1 --refresh-scenes 4 --save-every 100 --weights "$W" --state "$S" \
+    --refresh-every 1 --refresh-scenes 4 --save-every 100 --weights "$W" --state "$S" $EXTRA \
     --log "$OUT/train_gpu.jsonl" 2>&1 | tee "$OUT/train_gpu.out"
 cp "$W" "$OUT/dels_mvs.safetensors"
 cp "$S" "$OUT/train_state.pt"
