@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import signal
 import sys
@@ -255,31 +254,31 @@ def er_parameter_names(net: DelsNet) -> list[str]:
     return [n for n, _ in net.named_parameters() if not n.startswith(("cnet.", "refiner."))]
 
 
+def _grown(net: DelsNet, part: str, version: int, **cfg_changes) -> DelsNet:
+    """The same network with a new part (its parameters named `part`...) added by cfg_changes; every
+    other tensor keeps its value. `version` is the first architecture version that knows the part, so
+    older code refuses such a file with a clear message."""
+    from dataclasses import replace
+    grown = DelsNet(replace(net.cfg, version=max(net.cfg.version, version), **cfg_changes)).to(
+        next(net.parameters()).device)
+    missing, unexpected = grown.load_state_dict(net.state_dict(), strict=False)
+    if unexpected or any(not k.startswith(part) for k in missing):
+        raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
+    return grown
+
+
 def grow_detail(net: DelsNet, width: int) -> DelsNet:
     """The same network with a level-0 detail branch of `width` added to the FPN (architecture
     v3). The branch's last convolution is zero, so the grown network computes what `net` did."""
-    from dataclasses import replace
-    # version 3 is the first that knows the branch, so older code refuses such a file clearly
-    grown = DelsNet(replace(net.cfg, fpn_detail_width=width, version=max(net.cfg.version, 3))).to(
-        next(net.parameters()).device)
-    missing, unexpected = grown.load_state_dict(net.state_dict(), strict=False)
-    if unexpected or any(not k.startswith("fpn.detail.") for k in missing):
-        raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
-    return grown
+    return _grown(net, "fpn.detail.", 3, fpn_detail_width=width)
 
 
 def grow_refiner(net: DelsNet, width: int) -> DelsNet:
     """The same network with a sub-pixel refiner of `width` added (architecture v4); everything
     else keeps its weights. Until trained the refiner moves estimates by noise, so it is trained
     (`--refiner-only`) before such a file is used."""
-    from dataclasses import replace
     torch.manual_seed(0)
-    grown = DelsNet(replace(net.cfg, refiner_width=width, version=max(net.cfg.version, 4))).to(
-        next(net.parameters()).device)
-    missing, unexpected = grown.load_state_dict(net.state_dict(), strict=False)
-    if unexpected or any(not k.startswith("refiner.") for k in missing):
-        raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
-    return grown
+    return _grown(net, "refiner.", 4, refiner_width=width)
 
 
 def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) -> dict:

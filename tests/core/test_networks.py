@@ -1,6 +1,4 @@
 """Networks: shapes, gradients, CPU/CUDA parity, weights I/O."""
-import os
-
 import pytest
 import torch
 

@@ -1,9 +1,9 @@
-"""The learned parts of DELS-MVS: feature pyramid, one ER-Net per level, C-Net."""
+"""The learned parts of DELS-MVS: feature pyramid, one ER-Net per level, C-Net, and the optional
+sub-pixel refiner (our addition)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, asdict, field
+from dataclasses import dataclass, asdict
 
-import torch
 import torch.nn as nn
 
 from .cnet import CNet
