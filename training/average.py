@@ -76,7 +76,8 @@ def recompute_batchnorm(net: DelsNet, batches: int, *, batch: int = 4, width: in
     try:
         with torch.no_grad():
             for i in range(batches):
-                batch_features(net, make_batch(scenes.pairs(batch, rng), "cpu"))
+                # the BatchNorm layers are the FPN's: the refiner's features are not needed
+                batch_features(net, make_batch(scenes.pairs(batch, rng), "cpu"), refiner=False)
                 if i % 2 == 1:
                     scenes.refresh(1, rng)
     finally:

@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from dels_blender.core.config import SearchOptions, parse_iterations
 from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, level_lines, refiner_offset
 from dels_blender.core.models import DelsNet, ModelConfig
-from dels_blender.core.models.refiner import SAMPLE_STEP, refiner_loss
+from dels_blender.core.models.refiner import REACH, SAMPLE_STEP, refiner_loss
 from dels_blender.core.search import partition_labels
 from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights
 
@@ -169,17 +169,17 @@ def visible_at_levels(visible: torch.Tensor) -> list[torch.Tensor]:
     return [visible, F.avg_pool2d(v, 2)[:, 0] > 0.99, F.avg_pool2d(v, 4)[:, 0] > 0.99]
 
 
-def batch_features(net: DelsNet, batch: dict) -> tuple[ViewFeatures, ViewFeatures]:
+def batch_features(net: DelsNet, batch: dict, refiner: bool = True) -> tuple[ViewFeatures, ViewFeatures]:
     """The FPN features of a batch's references and sources, as training computes them (its
     BatchNorm layers see these passes: training.average measures their statistics the same way)."""
     B = batch["ref"].shape[0]
     if batch["src"].shape == batch["ref"].shape:  # one FPN pass for both
-        feats = ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0))
+        feats = ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0), refiner)
         r = feats.refine
         return (ViewFeatures([[x[:B] for x in p] for p in feats.pyr], None if r is None else r[:B]),
                 ViewFeatures([[x[B:] for x in p] for p in feats.pyr], None if r is None else r[B:]))
     # a cropped reference, whole sources
-    return ViewFeatures.compute(net, batch["ref"]), ViewFeatures.compute(net, batch["src"])
+    return ViewFeatures.compute(net, batch["ref"], refiner), ViewFeatures.compute(net, batch["src"], refiner)
 
 
 def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er: bool, train_c: bool):
@@ -224,8 +224,8 @@ def refiner_step(net: DelsNet, batch: dict):
     B, _, H, W = batch["ref"].shape
     opts = SearchOptions(refiner=False)  # the paper's inference iterations: the estimates it will refine
     with torch.no_grad():
-        ref, src = batch_features(net, batch)
-    # the refiner's own features again, with their gradient (the FPN's stay frozen)
+        ref, src = batch_features(net, batch, refiner=False)
+    # the refiner's own features, with their gradient (the FPN's stay frozen)
     ref.refine = net.refiner.features(batch["ref"], ref.pyr[0][0])
     src.refine = net.refiner.features(batch["src"], src.pyr[0][0])
     with torch.no_grad():
@@ -240,7 +240,7 @@ def refiner_step(net: DelsNet, batch: dict):
     offset = refiner_offset(net, ref, src, L, res)
     loss = refiner_loss(offset, torch.nan_to_num(target), m)
     with torch.no_grad():
-        near = m & (target.abs() < 3.0)
+        near = m & (target.abs() < REACH)
         n = near.sum().clamp_min(1)
         out = {"r_loss": float(loss.detach()),
                "near": float(near.sum() / m.sum().clamp_min(1)),   # share of matches within the reach

@@ -25,10 +25,11 @@ class ViewFeatures:
     refine: Optional[torch.Tensor] = None
 
     @staticmethod
-    def compute(net: DelsNet, image: torch.Tensor) -> "ViewFeatures":
-        """image [B, 3, H, W] float in [0, 1]."""
+    def compute(net: DelsNet, image: torch.Tensor, refiner: bool = True) -> "ViewFeatures":
+        """image [B, 3, H, W] float in [0, 1]. refiner=False leaves out the refiner's features
+        (for a search that will not be refined)."""
         pyr = [ERNet.pyramid(f) for f in net.fpn(image)]
-        refine = net.refiner.features(image, pyr[0][0]) if net.refiner is not None else None
+        refine = net.refiner.features(image, pyr[0][0]) if refiner and net.refiner is not None else None
         return ViewFeatures(pyr, refine)
 
 

@@ -159,7 +159,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
                     del feats[n]
             for n in [r] + srcs:
                 if n not in feats:
-                    feats[n] = ViewFeatures.compute(net, image_tensor(prepared[n], device))
+                    feats[n] = ViewFeatures.compute(net, image_tensor(prepared[n], device), refiner=opts.refiner)
             Kr = torch.as_tensor(ref.K, dtype=torch.float64, device=device)[None]
             Tr = torch.as_tensor(ref.cam_from_world, dtype=torch.float64, device=device)[None]
             cand_d, cand_c, cand_dd, cand_v = [], [], [], []
