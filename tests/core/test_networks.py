@@ -18,15 +18,16 @@ def _pair(W=64, H=48):
     return K, Tr, Ts
 
 
-def _run(net, device="cpu", W=64, H=48, record=False):
+def _run(net, device="cpu", W=64, H=48, record=False, opts=None):
     torch.manual_seed(1)
     img = torch.rand(2, 3, H, W, device=device)
     K, Tr, Ts = (x.to(device) for x in _pair(W, H))
     f = ViewFeatures.compute(net, img)
-    ref = ViewFeatures([[x[:1] for x in p] for p in f.pyr])
-    src = ViewFeatures([[x[1:] for x in p] for p in f.pyr])
+    r = f.refine
+    ref = ViewFeatures([[x[:1] for x in p] for p in f.pyr], None if r is None else r[:1])
+    src = ViewFeatures([[x[1:] for x in p] for p in f.pyr], None if r is None else r[1:])
     lines = level_lines(K, K, Tr, Ts, (H, W), torch.tensor([4.0], dtype=torch.float64, device=device))
-    return estimate_depth(net, ref, src, lines, SearchOptions(), record=record)
+    return estimate_depth(net, ref, src, lines, opts or SearchOptions(), record=record)
 
 
 def test_shapes():
@@ -161,18 +162,6 @@ def test_weights_round_trip_and_bad_files(tmp_path):
         load_weights(q)
 
 
-def _run_refined(net, opts, W=64, H=48):
-    torch.manual_seed(1)
-    img = torch.rand(2, 3, H, W)
-    K, Tr, Ts = _pair(W, H)
-    f = ViewFeatures.compute(net, img)
-    ref = ViewFeatures([[x[:1] for x in p] for p in f.pyr], f.refine[:1])
-    src = ViewFeatures([[x[1:] for x in p] for p in f.pyr], f.refine[1:])
-    lines = level_lines(K, K, Tr, Ts, (H, W), torch.tensor([4.0], dtype=torch.float64))
-    with torch.no_grad():
-        return estimate_depth(net, ref, src, lines, opts)
-
-
 def test_the_refiner_moves_only_inner_estimates_within_its_reach(tmp_path):
     from dels_blender.core.models.refiner import REACH
     torch.manual_seed(0)
@@ -184,8 +173,9 @@ def test_the_refiner_moves_only_inner_estimates_within_its_reach(tmp_path):
     assert back.cfg.version == 4 and back.cfg.refiner_width == 8 and back.refiner is not None
     for k, v in net.state_dict().items():
         assert torch.equal(v, back.state_dict()[k]), k
-    off, _ = _run_refined(net, SearchOptions(refiner=False))
-    on, _ = _run_refined(net, SearchOptions())
+    with torch.no_grad():
+        off, _ = _run(net, opts=SearchOptions(refiner=False))
+        on, _ = _run(net)
     moved = (on.E - off.E).abs()
     inner = off.valid & ~off.last_outer
     assert moved[inner].max() <= REACH + 1e-6 and (moved[inner] > 0).float().mean() > 0.5
@@ -195,7 +185,8 @@ def test_the_refiner_moves_only_inner_estimates_within_its_reach(tmp_path):
     # without the switch the search is the network's without a refiner
     plain = DelsNet(ModelConfig()).eval()
     plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("refiner.")})
-    same, _ = _run(plain)
+    with torch.no_grad():
+        same, _ = _run(plain)
     assert torch.equal(same.E, off.E)
 
 
