@@ -59,7 +59,7 @@ def one_run(width: int, height: int, device: str, repeat: int, threads: int, ref
         times.append(time.perf_counter() - t)
     times = times[1:]
     return dict(size=f"{width}x{height}", device=device, threads=torch.get_num_threads(),
-                refiner=bool(net.refiners()) and refiner,
+                refiner=net.refiner is not None and refiner,
                 seconds_median=round(float(np.median(times)), 2), seconds_all=[round(x, 2) for x in times],
                 peak_rss_gb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2, 2),
                 peak_cuda_gb=round(torch.cuda.max_memory_allocated() / 1024 ** 3, 2) if device == "cuda" else None)

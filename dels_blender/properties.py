@@ -29,8 +29,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
                     "off: the partition's centre, the paper's estimate")
     refiner: BoolProperty(
         name="Learned Refiner", default=True,
-        description="Let the weights' learned line refiners move each depth once more after the search "
-                    "(where the weights have them); off: the search's own estimate")
+        description="Let the weights' sub-pixel refiner move each depth once more after the search "
+                    "(where the weights have one); off: the search's own estimate")
     coherent_fusion: BoolProperty(
         name="Coherent Fusion", default=True,
         description="Of each view's per-source depths prefer those that agree with their neighbourhood; "

@@ -42,7 +42,7 @@ def level_truths(depth: np.ndarray):
 
 def diagnose_pair(net, ref_feats, src_feats, lines, gt: np.ndarray, opts) -> dict:
     """ca<2 % of each run in RUNS, and per (level, iteration) [active, inner, inner correct, within ±1].
-    Every run's estimate goes through the weights' line refiners as the pipeline's does (unless
+    Every run's estimate goes through the weights' sub-pixel refiner as the pipeline's does (unless
     opts.refiner is off or the file has none), so the network run is what the pipeline reports."""
     import torch
     from dels_blender.core.estimate import network_classifier, refine
@@ -55,7 +55,7 @@ def diagnose_pair(net, ref_feats, src_feats, lines, gt: np.ndarray, opts) -> dic
         def classify(level, L, E, delta, ol=oracle_levels):
             return oracle(level, L, E, delta) if level in ol else network(level, L, E, delta)
         res = dels_search(classify, lines, opts, record=(name == "network"))
-        if opts.refiner and net.refiners():
+        if opts.refiner and net.refiner is not None:
             res = refine(net, ref_feats, src_feats, lines[0], res)
         out["ca2"][name] = share_within_2pct(res.depth[0].double().numpy(), gt)
         if name != "network":
@@ -175,7 +175,7 @@ def main(argv=None):
     ap.add_argument("--no-subpartition", action="store_true",
                     help="the last partition's centre as the estimate (the paper's), no refinement inside it")
     ap.add_argument("--no-refiner", action="store_true",
-                    help="leave out the weights' learned line refiners (where the file has them): the search alone")
+                    help="leave out the weights' learned sub-pixel refiner (where the file has one): the search alone")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args(argv)
     search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition,

@@ -327,7 +327,7 @@ def main(argv=None):
     ap.add_argument("--no-subpartition", action="store_true",
                     help="the last partition's centre as the estimate (the paper's), no refinement inside it")
     ap.add_argument("--no-refiner", action="store_true",
-                    help="leave out the weights' learned line refiners (where the file has them): the search's own estimate")
+                    help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,

@@ -10,12 +10,10 @@ depth, cross-entropy of every DELS iteration against the ground-truth partition 
 formula), no gradient through the previous iteration, levels trained progressively (2, then 2+1,
 then all). C-Net: BCE against |p_gt - p| < γ = 0.6 px on the detached entropy map; it is trained
 beside ER-Net from stage 3 on (its input is detached, so it cannot affect ER-Net), and alone at
-the end (`--cnet-only`), as the paper trains it after ER-Net. The line refiners (our addition) are
-trained last, together and alone (`--refiner-only`; `--grow-refiner WIDTH` adds the sub-pixel refiner,
-architecture v4, and `--grow-wide-refiner WIDTH` the wide one before it, v5, to a file without them):
-the frozen search at the paper's inference iterations, then the wide refiner's cross-entropy of the
-true position along the line and the sub-pixel refiner's L1 between its offset and the true match,
-each on the estimates the step before it hands on.
+the end (`--cnet-only`), as the paper trains it after ER-Net. The sub-pixel refiner (our addition,
+architecture v4) is trained last and alone (`--refiner-only`, `--grow-refiner WIDTH` adds it to a file
+without one): the frozen search at the paper's inference iterations, then an L1 loss between the
+refiner's offset and the true match along the line.
 
 The defaults are the recipe of the shipped run (since session 8), so `--minutes N` alone continues
 it unchanged: the references are 160x128 windows of scenes rendered at 1, 1, 2 and 4 times that
@@ -41,9 +39,9 @@ import torch
 import torch.nn.functional as F
 
 from dels_blender.core.config import SearchOptions, parse_iterations
-from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, level_lines, refined_residual
+from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, level_lines, refiner_offset
 from dels_blender.core.models import DelsNet, ModelConfig
-from dels_blender.core.models.refiner import REACH, SAMPLE_STEP, refiner_loss, wide_refiner_loss
+from dels_blender.core.models.refiner import REACH, SAMPLE_STEP, refiner_loss
 from dels_blender.core.search import partition_labels
 from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights
 
@@ -177,8 +175,9 @@ def batch_features(net: DelsNet, batch: dict, refiner: bool = True) -> tuple[Vie
     B = batch["ref"].shape[0]
     if batch["src"].shape == batch["ref"].shape:  # one FPN pass for both
         feats = ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0), refiner)
-        return (ViewFeatures([[x[:B] for x in p] for p in feats.pyr], [x[:B] for x in feats.refine]),
-                ViewFeatures([[x[B:] for x in p] for p in feats.pyr], [x[B:] for x in feats.refine]))
+        r = feats.refine
+        return (ViewFeatures([[x[:B] for x in p] for p in feats.pyr], None if r is None else r[:B]),
+                ViewFeatures([[x[B:] for x in p] for p in feats.pyr], None if r is None else r[B:]))
     # a cropped reference, whole sources
     return ViewFeatures.compute(net, batch["ref"], refiner), ViewFeatures.compute(net, batch["src"], refiner)
 
@@ -221,16 +220,14 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
 
 def refiner_step(net: DelsNet, batch: dict):
     """One step's refiner loss (not yet backpropagated) and metrics: the search and the features
-    frozen (no gradient), each refiner trained on the estimates it is handed at inference: the wide
-    one on the search's own level-0 estimates, the sub-pixel one on the wide one's (detached)."""
+    frozen (no gradient), the refiner trained on the search's own level-0 estimates."""
     B, _, H, W = batch["ref"].shape
     opts = SearchOptions(refiner=False)  # the paper's inference iterations: the estimates it will refine
     with torch.no_grad():
         ref, src = batch_features(net, batch, refiner=False)
-    # the refiners' own features, with their gradient (the FPN's stay frozen)
-    refiners = net.refiners()
-    ref.refine = [r.features(batch["ref"], ref.pyr[0][0]) for r in refiners]
-    src.refine = [r.features(batch["src"], src.pyr[0][0]) for r in refiners]
+    # the refiner's own features, with their gradient (the FPN's stay frozen)
+    ref.refine = net.refiner.features(batch["ref"], ref.pyr[0][0])
+    src.refine = net.refiner.features(batch["src"], src.pyr[0][0])
     with torch.no_grad():
         lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W),
                             batch["depth0"], LEVELS)
@@ -238,49 +235,23 @@ def refiner_step(net: DelsNet, batch: dict):
         L = lines[0]
         gt = batch["depth"]
         E_gt = L.depth_to_residual(gt.clamp_min(1e-12))
-        inner = res.valid & ~res.last_outer
-        m = (gt > 0) & batch["visible"] & inner & torch.isfinite(E_gt)
-    E = res.E
-    loss = torch.zeros((), device=E.device)
-    out = {}
-    for r, fr, fs in zip(refiners, ref.refine, src.refine):
-        target = torch.nan_to_num((E_gt - E).float())
-        E_next, offset, logits = refined_residual(r, fr, fs, L, E, inner)
-        with torch.no_grad():
-            n_m = m.sum().clamp_min(1)
-            after = torch.nan_to_num((E_gt - E_next).float())
-        if r.peak:   # the wide refiner: "w_" metrics over all pixels it is handed
-            part = wide_refiner_loss(logits, target, m, r.sample_step)
-            out.update({"w_loss": float(part.detach()),
-                        "w_near": float((m & (target.abs() < r.reach)).sum() / n_m),
-                        "w_epi<1_before": float((m & (target.abs() < 1)).sum() / n_m),
-                        "w_epi<1_after": float((m & (after.abs() < 1)).sum() / n_m)})
-        else:        # the sub-pixel refiner: metrics over the matches within its reach
-            part = refiner_loss(offset, target, m)
-            with torch.no_grad():
-                near = m & (target.abs() < REACH)
-                n = near.sum().clamp_min(1)
-            out.update({"r_loss": float(part.detach()),
-                        "near": float(near.sum() / n_m),   # share of matches within the reach
-                        "epi<q_before": float(((target.abs() < SAMPLE_STEP) & near).sum() / n),
-                        "epi<q_after": float(((after.abs() < SAMPLE_STEP) & near).sum() / n)})
-        loss = loss + part
-        E = E_next.detach()
+        target = (E_gt - res.E).float()
+        m = (gt > 0) & batch["visible"] & res.valid & ~res.last_outer & torch.isfinite(target)
+    offset = refiner_offset(net, ref, src, L, res)
+    loss = refiner_loss(offset, torch.nan_to_num(target), m)
+    with torch.no_grad():
+        near = m & (target.abs() < REACH)
+        n = near.sum().clamp_min(1)
+        out = {"r_loss": float(loss.detach()),
+               "near": float(near.sum() / m.sum().clamp_min(1)),   # share of matches within the reach
+               "epi<q_before": float(((target.abs() < SAMPLE_STEP) & near).sum() / n),
+               "epi<q_after": float((((target - offset).abs() < SAMPLE_STEP) & near).sum() / n)}
     return loss, out
 
 
-REFINER_PARTS = ("refiner.", "wide_refiner.")
-
-
 def er_parameter_names(net: DelsNet) -> list[str]:
-    """The parameters opt_er optimises, in its order (everything but the C-Net and the refiners)."""
-    return [n for n, _ in net.named_parameters() if not n.startswith(("cnet.",) + REFINER_PARTS)]
-
-
-
-def refiner_parameter_names(net: DelsNet) -> list[str]:
-    """The parameters opt_r optimises, in its order (both refiners')."""
-    return [n for n, _ in net.named_parameters() if n.startswith(REFINER_PARTS)]
+    """The parameters opt_er optimises, in its order (everything but the C-Net and the refiner)."""
+    return [n for n, _ in net.named_parameters() if not n.startswith(("cnet.", "refiner."))]
 
 
 def _grown(net: DelsNet, part: str, version: int, **cfg_changes) -> DelsNet:
@@ -310,13 +281,6 @@ def grow_refiner(net: DelsNet, width: int) -> DelsNet:
     return _grown(net, "refiner.", 4, refiner_width=width)
 
 
-def grow_wide_refiner(net: DelsNet, width: int) -> DelsNet:
-    """The same network with a wide refiner of `width` added before the sub-pixel one (architecture
-    v5); everything else keeps its weights. It is trained (`--refiner-only`) before such a file is used."""
-    torch.manual_seed(0)
-    return _grown(net, "wide_refiner.", 5, wide_refiner_width=width)
-
-
 def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) -> dict:
     """An Adam state_dict saved for parameters `old_names` re-keyed for `new_names` (by name):
     the kept parameters keep their moments, new ones start fresh."""
@@ -327,7 +291,7 @@ def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) ->
 
 
 def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_path: str = STATE,
-                 grow_detail_width: int = 0, grow_refiner_width: int = 0, grow_wide_width: int = 0):
+                 grow_detail_width: int = 0, grow_refiner_width: int = 0):
     """-> net, opt_er, opt_c, opt_r (None without a refiner), state."""
     if not fresh and os.path.isfile(weights):
         net = load_weights(weights, device)
@@ -335,22 +299,16 @@ def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_p
         torch.manual_seed(0)
         net = DelsNet(ModelConfig()).to(device)
     old_names = er_parameter_names(net)
-    old_r_names = refiner_parameter_names(net)
     if grow_detail_width and net.cfg.fpn_detail_width == 0:
         net = grow_detail(net, grow_detail_width)
         print(f"grew a level-0 detail branch of width {grow_detail_width} (architecture v{net.cfg.version})")
     if grow_refiner_width and net.refiner is None:
         net = grow_refiner(net, grow_refiner_width)
         print(f"grew a sub-pixel refiner of width {grow_refiner_width} (architecture v{net.cfg.version})")
-    if grow_wide_width and net.wide_refiner is None:
-        net = grow_wide_refiner(net, grow_wide_width)
-        print(f"grew a wide refiner of width {grow_wide_width} (architecture v{net.cfg.version})")
     er_names = set(er_parameter_names(net))
     opt_er = torch.optim.Adam([p for n, p in net.named_parameters() if n in er_names], lr=lr)
     opt_c = torch.optim.Adam(net.cnet.parameters(), lr=lr)
-    r_names = refiner_parameter_names(net)
-    params = dict(net.named_parameters())
-    opt_r = torch.optim.Adam([params[n] for n in r_names], lr=lr) if r_names else None
+    opt_r = torch.optim.Adam(net.refiner.parameters(), lr=lr) if net.refiner is not None else None
     state = {"step": 0, "cnet_step": 0, "refiner_step": 0, "seconds": 0.0, "samples": 0, "next_seed": 0}
     if not fresh and os.path.isfile(state_path):
         st = torch.load(state_path, map_location=device, weights_only=True)
@@ -362,9 +320,7 @@ def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_p
         except (ValueError, KeyError) as e:  # the parameter set changed (architecture version)
             print(f"optimiser state not reused ({e}); Adam restarts, step counter kept")
         if opt_r is not None and "opt_r" in st:
-            # a grown refiner starts fresh, the other keeps its moments
-            opt_r.load_state_dict(st["opt_r"] if r_names == old_r_names else
-                                  remap_adam_state(st["opt_r"], old_r_names, r_names))
+            opt_r.load_state_dict(st["opt_r"])
         state.update({k: st[k] for k in state if k in st})
         for g in opt_er.param_groups + opt_c.param_groups + (opt_r.param_groups if opt_r else []):
             g["lr"] = lr
@@ -409,12 +365,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fresh", action="store_true", help="start from random weights")
     ap.add_argument("--cnet-only", action="store_true", help="freeze ER-Net, train C-Net alone")
     ap.add_argument("--refiner-only", action="store_true",
-                    help="freeze the search's networks, train the line refiners alone on the estimates of the "
+                    help="freeze the search's networks, train the sub-pixel refiner alone on the estimates of the "
                          "paper's inference iterations (2,2,4; --iterations does not apply)")
     ap.add_argument("--grow-refiner", type=int, default=0, metavar="WIDTH",
                     help="add the sub-pixel refiner (architecture v4) to weights that lack it")
-    ap.add_argument("--grow-wide-refiner", type=int, default=0, metavar="WIDTH",
-                    help="add the wide refiner (architecture v5), which runs before the sub-pixel one")
     ap.add_argument("--save-every", type=int, default=100)
     ap.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                     help="also keep the weights every N steps of this run, as SNAPSHOTS/stepS.safetensors, for "
@@ -438,7 +392,7 @@ def main(argv=None):
     if args.threads:
         torch.set_num_threads(args.threads)
     net, opt_er, opt_c, opt_r, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state,
-                                                    args.grow_detail, args.grow_refiner, args.grow_wide_refiner)
+                                                    args.grow_detail, args.grow_refiner)
     if args.refiner_only and opt_r is None:
         print("--refiner-only needs weights with a refiner: add one with --grow-refiner WIDTH", file=sys.stderr)
         return 2
@@ -447,8 +401,8 @@ def main(argv=None):
     frozen_er = args.cnet_only or args.refiner_only
     net.train(not frozen_er)
     net.cnet.train(not args.refiner_only)
-    for r in net.refiners():
-        r.train(args.refiner_only)
+    if net.refiner is not None:
+        net.refiner.train(args.refiner_only)
     opts = SearchOptions(iterations=args.iterations)
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     scales = tuple(int(x) for x in args.render_scales.split(","))
@@ -509,8 +463,8 @@ def main(argv=None):
                      levels=list(levels), sec=round(dt, 2))
             hist.append(m)
             if done % 10 == 0:
-                keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%", "w_loss", "w_near", "w_epi<1_before",
-                        "w_epi<1_after", "r_loss", "near", "epi<q_before", "epi<q_after"]
+                keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%", "r_loss", "near", "epi<q_before",
+                        "epi<q_after"]
                 avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
                        if any(k in h for h in hist[-10:])}
                 line = dict(step=state["step"], cnet_step=state["cnet_step"], refiner_step=state["refiner_step"],

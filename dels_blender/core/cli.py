@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-subpartition", action="store_true",
                    help="report the last partition's centre (the paper's estimate) instead of refining inside it")
     r.add_argument("--no-refiner", action="store_true",
-                   help="leave out the weights' learned line refiners (where the file has them): the search's own estimate")
+                   help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
     r.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")

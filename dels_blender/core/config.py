@@ -16,9 +16,8 @@ class SearchOptions:
     # the final estimate moves from the last chosen partition's centre (the paper's Eq. 5) to the
     # probability-weighted mean of it and its neighbours: +0.9 ca<2 % on the validation split
     subpartition: bool = True
-    # then the weights' line refiners, where the file has them, move it once more: the wide one
-    # (architecture v5) by up to ±12 px at 1 px steps, the sub-pixel one (v4) by up to ±3 px at
-    # 0.25 px steps (models/refiner.py)
+    # then the weights' sub-pixel refiner, where the file has one (architecture v4), moves it once
+    # more by up to ±3 px at 0.25 px steps (models/refiner.py)
     refiner: bool = True
 
 

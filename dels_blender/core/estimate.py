@@ -1,16 +1,16 @@
 """One reference + one source -> depth, confidence, ΔD: epipolar lines per level, DELS search with
-ER-Net as its classifier, the line refiners where the weights have them, C-Net on the entropy
+ER-Net as its classifier, the sub-pixel refiner where the weights have one, C-Net on the entropy
 map. Shared by the pipeline and by training."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
 import torch
 
 from .config import SearchOptions
 from .geometry import EpipolarLines, epipolar_lines, relative_pose, scale_intrinsics
-from .models import DelsNet, ERNet, LineRefiner
+from .models import DelsNet, ERNet
 from .search import SearchResult, dels_search, finish
 
 LEVELS = (2, 1, 0)
@@ -19,17 +19,17 @@ LEVELS = (2, 1, 0)
 @dataclass
 class ViewFeatures:
     """FPN features of one view, with each level's U-Net pyramid: pyr[j] = [f, f/2, f/4]; and the
-    line refiners' features, one per refiner in `net.refiners()` order (empty without refiners)."""
+    sub-pixel refiner's features (None without a refiner)."""
 
     pyr: list[list[torch.Tensor]]
-    refine: list[torch.Tensor] = field(default_factory=list)
+    refine: Optional[torch.Tensor] = None
 
     @staticmethod
     def compute(net: DelsNet, image: torch.Tensor, refiner: bool = True) -> "ViewFeatures":
-        """image [B, 3, H, W] float in [0, 1]. refiner=False leaves out the refiners' features
+        """image [B, 3, H, W] float in [0, 1]. refiner=False leaves out the refiner's features
         (for a search that will not be refined)."""
         pyr = [ERNet.pyramid(f) for f in net.fpn(image)]
-        refine = [r.features(image, pyr[0][0]) for r in net.refiners()] if refiner else []
+        refine = net.refiner.features(image, pyr[0][0]) if refiner and net.refiner is not None else None
         return ViewFeatures(pyr, refine)
 
 
@@ -64,25 +64,18 @@ def confidence(net: DelsNet, result: SearchResult) -> torch.Tensor:
     return net.cnet(result.entropy.unsqueeze(1))[:, 0]
 
 
-def refined_residual(refiner: LineRefiner, ref_feat: torch.Tensor, src_feat: torch.Tensor, L0: EpipolarLines,
-                     E: torch.Tensor, inner: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One refiner on level-0 residuals E [B, H, W] -> (E moved by its offset where `inner`, the
-    offset [B, H, W] in px, its logits [B, 25, H, W])."""
-    off, logits = refiner(ref_feat, src_feat, L0.residual_to_point(E), L0.dir)
-    return torch.where(inner, L0.clamp_residual(E + off.detach().to(E.dtype)), E), off, logits
+def refiner_offset(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, L0: EpipolarLines,
+                   res: SearchResult) -> torch.Tensor:
+    """The refiner's offset [B, H, W] (px along the line) of the level-0 estimate res.E."""
+    return net.refiner(ref.refine, src.refine, L0.residual_to_point(res.E), L0.dir)[0]
 
 
 @torch.no_grad()
 def refine(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, L0: EpipolarLines, res: SearchResult) -> SearchResult:
-    """The search's result with its level-0 estimate moved by each refiner in turn, where the search
-    ended inside the line (an outer last choice has no match to refine)."""
-    refiners = net.refiners()
-    if len(ref.refine) != len(refiners) or len(src.refine) != len(refiners):
-        raise ValueError("refinement needs the refiners' features (ViewFeatures.compute(..., refiner=True))")
-    inner = res.valid & ~res.last_outer
-    E = res.E
-    for r, fr, fs in zip(refiners, ref.refine, src.refine):
-        E, _, _ = refined_residual(r, fr, fs, L0, E, inner)
+    """The search's result with its level-0 estimate moved by the refiner, where the search ended
+    inside the line (an outer last choice has no match to refine)."""
+    off = refiner_offset(net, ref, src, L0, res)
+    E = torch.where(res.valid & ~res.last_outer, L0.clamp_residual(res.E + off.to(res.E.dtype)), res.E)
     return finish(L0, 0, E, res.delta, res.entropy, res.last_outer, res.records)
 
 
@@ -93,6 +86,6 @@ def estimate_depth(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, lines: Se
     """-> (SearchResult, confidence [B, H, W])."""
     res = dels_search(network_classifier(net, ref, src), lines, opts, levels=levels, record=record,
                       cancel=cancel, on_iteration=on_iteration)
-    if opts.refiner and net.refiners() and levels[-1] == 0:
+    if opts.refiner and net.refiner is not None and levels[-1] == 0:
         res = refine(net, ref, src, lines[0], res)
     return res, confidence(net, res)

@@ -24,8 +24,8 @@ def _run(net, device="cpu", W=64, H=48, record=False, opts=None):
     K, Tr, Ts = (x.to(device) for x in _pair(W, H))
     f = ViewFeatures.compute(net, img)
     r = f.refine
-    ref = ViewFeatures([[x[:1] for x in p] for p in f.pyr], [x[:1] for x in r])
-    src = ViewFeatures([[x[1:] for x in p] for p in f.pyr], [x[1:] for x in r])
+    ref = ViewFeatures([[x[:1] for x in p] for p in f.pyr], None if r is None else r[:1])
+    src = ViewFeatures([[x[1:] for x in p] for p in f.pyr], None if r is None else r[1:])
     lines = level_lines(K, K, Tr, Ts, (H, W), torch.tensor([4.0], dtype=torch.float64, device=device))
     return estimate_depth(net, ref, src, lines, opts or SearchOptions(), record=record)
 
@@ -165,8 +165,8 @@ def test_weights_round_trip_and_bad_files(tmp_path):
 def test_the_refiner_moves_only_inner_estimates_within_its_reach(tmp_path):
     from dels_blender.core.models.refiner import REACH
     torch.manual_seed(0)
-    net = DelsNet(ModelConfig(refiner_width=8, version=4)).eval()
-    # a version-4 file (a sub-pixel refiner, no wide one) comes back as it was
+    net = DelsNet(ModelConfig(refiner_width=8)).eval()
+    # a file with a refiner is version 4 and comes back with it
     p = str(tmp_path / "w.safetensors")
     save_weights(net, p)
     back = load_weights(p)
@@ -190,49 +190,10 @@ def test_the_refiner_moves_only_inner_estimates_within_its_reach(tmp_path):
     assert torch.equal(same.E, off.E)
 
 
-def test_the_wide_refiner_runs_before_the_sub_pixel_one_within_both_reaches(tmp_path):
-    from dels_blender.core.models.refiner import REACH, WIDE_STEP
-    torch.manual_seed(0)
-    net = DelsNet(ModelConfig(refiner_width=8, wide_refiner_width=8)).eval()
-    assert net.refiners() == [net.wide_refiner, net.refiner] and net.wide_refiner.reach == 12 * WIDE_STEP
-    p = str(tmp_path / "w.safetensors")
-    save_weights(net, p)
-    back = load_weights(p)
-    assert back.cfg.version == 5 and back.cfg.wide_refiner_width == 8 and back.wide_refiner is not None
-    for k, v in net.state_dict().items():
-        assert torch.equal(v, back.state_dict()[k]), k
-    with torch.no_grad():
-        off, _ = _run(net, opts=SearchOptions(refiner=False))
-        on, _ = _run(net)
-    moved = (on.E - off.E).abs()
-    inner = off.valid & ~off.last_outer
-    assert moved[inner].max() <= net.wide_refiner.reach + REACH + 1e-6
-    assert (moved[inner] > REACH).any(), "the wide refiner never moved beyond the sub-pixel one's reach"
-    assert torch.equal(on.E[~inner], off.E[~inner])
-    # with the switch off, the search is the network's without refiners
-    plain = DelsNet(ModelConfig()).eval()
-    plain.load_state_dict({k: v for k, v in net.state_dict().items() if "refiner." not in k})
-    with torch.no_grad():
-        same, _ = _run(plain)
-    assert torch.equal(same.E, off.E)
-
-
-def test_peak_offset_reads_the_likeliest_sample_and_its_neighbours():
-    from dels_blender.core.models.refiner import peak_offset
-    logits = torch.full((1, 25, 1, 2), -30.0)
-    logits[0, 20, 0, 0] = 5.0                      # one clear peak at +8 samples
-    logits[0, 3, 0, 1], logits[0, 4, 0, 1] = 5.0, 5.0  # a peak shared by samples 3 and 4 (-9, -8)
-    logits[0, 18, 0, 1] = 4.0                      # a weaker far peak the soft-argmax would average in
-    off = peak_offset(logits, 1.0)[0, 0]
-    assert off[0].item() == pytest.approx(8.0, abs=1e-4)
-    assert off[1].item() == pytest.approx(-8.5, abs=1e-4)
-    assert peak_offset(logits, 0.5)[0, 0, 0].item() == pytest.approx(4.0, abs=1e-4)
-
-
 def test_the_refiner_finds_a_shift_it_can_see():
     """Its correlation prior alone (untrained) locates a known sub-pixel shift of a textured image
     better than the estimate it was handed."""
-    from dels_blender.core.models.refiner import LineRefiner
+    from dels_blender.core.models.refiner import SubpixelRefiner
     torch.manual_seed(0)
     ref_f = torch.nn.functional.normalize(torch.randn(1, 16, 32, 48), dim=1)
     ref_f = torch.nn.functional.avg_pool2d(ref_f, 3, 1, 1)   # smooth, so bilinear samples vary gently
@@ -246,7 +207,7 @@ def test_the_refiner_finds_a_shift_it_can_see():
     center = torch.stack([xs, ys])[None]                      # handed the estimate "no shift"
     direction = torch.zeros_like(center)
     direction[:, 0] = 1.0
-    r = LineRefiner(fpn_ch=8, width=8, feat_ch=16)
+    r = SubpixelRefiner(fpn_ch=8, width=8, feat_ch=16)
     with torch.no_grad():
         r.head.weight.zero_()
         r.head.bias.zero_()

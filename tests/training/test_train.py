@@ -172,7 +172,7 @@ def test_refiner_only_grows_and_trains_the_refiner_alone(tmp_path, capsys):
     a = load_weights(w).state_dict()
     train.main(["--refiner-only", "--grow-refiner", "8", "--steps", "3"] + common)
     net = load_weights(w)
-    assert net.cfg.version >= 4 and net.cfg.refiner_width == 8 and net.wide_refiner is None
+    assert net.cfg.version == 4 and net.cfg.refiner_width == 8
     b = net.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a), "a frozen part moved"
     assert weights_info(w)["refiner_steps"] == 3 and weights_info(w)["er_steps"] == 1
@@ -187,34 +187,3 @@ def test_refiner_only_grows_and_trains_the_refiner_alone(tmp_path, capsys):
     train.main(["--steps", "1"] + common)
     d = load_weights(w).state_dict()
     assert all(torch.equal(c[k], d[k]) for k in c if k.startswith("refiner."))
-
-
-def test_grow_wide_refiner_trains_both_refiners_and_keeps_the_sub_pixel_ones_moments(tmp_path):
-    """--grow-wide-refiner adds the wide refiner (architecture v5) before a trained sub-pixel one;
-    --refiner-only then trains both, the sub-pixel refiner's Adam moments carried over by name."""
-    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
-    common = ["--batch", "2", "--width", "64", "--height", "48", "--views", "2", "--pool", "2",
-              "--render-scales", "1", "--weights", w, "--state", st, "--log", log]
-    train.main(["--fresh", "--steps", "1"] + common)
-    train.main(["--refiner-only", "--grow-refiner", "8", "--steps", "2"] + common)
-    a = load_weights(w).state_dict()
-    moments = torch.load(st, weights_only=True)["opt_r"]["state"]
-    train.main(["--refiner-only", "--grow-wide-refiner", "8", "--steps", "10"] + common)
-    net = load_weights(w)
-    assert net.cfg.version == 5 and net.cfg.wide_refiner_width == 8 and net.wide_refiner is not None
-    b = net.state_dict()
-    frozen = [k for k in a if not k.startswith("refiner.")]
-    assert all(torch.equal(a[k], b[k]) for k in frozen), "a frozen part moved"
-    for part in ("refiner.", "wide_refiner."):
-        assert any(not torch.equal(a.get(k, torch.zeros(0)), b[k]) for k in b if k.startswith(part)), part
-    s = torch.load(st, weights_only=True)
-    names = train.refiner_parameter_names(net)
-    assert len(s["opt_r"]["state"]) == len(names) > len(moments)
-    steps = {n: float(s["opt_r"]["state"][i]["step"]) for i, n in enumerate(names)}
-    assert all(v == (12 if n.startswith("refiner.") else 10) for n, v in steps.items()), steps
-    assert s["refiner_step"] == 12
-    last = json.loads(open(log).read().splitlines()[-1])
-    assert {"w_loss", "w_epi<1_before", "w_epi<1_after", "r_loss", "epi<q_after"} <= set(last)
-    # the ER-Net's optimiser leaves both refiners out
-    assert not any(n.startswith(train.REFINER_PARTS) for n in train.er_parameter_names(net))
-

@@ -1,5 +1,5 @@
 """The learned parts of DELS-MVS: feature pyramid, one ER-Net per level, C-Net, and the optional
-line refiners (our addition)."""
+sub-pixel refiner (our addition)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, asdict
@@ -9,12 +9,12 @@ import torch.nn as nn
 from .cnet import CNet
 from .ernet import ERNet, sample_along_line
 from .fpn import FeaturePyramid
-from .refiner import WIDE_STEP, LineRefiner
+from .refiner import SubpixelRefiner
 
 # 2: correlation-profile skip to the partition logits; 3: level-0 detail branch in the FPN;
-# 4: the sub-pixel refiner after the search; 5: the wide refiner before it
-ARCH_VERSION = 5
-READABLE_VERSIONS = (2, 3, 4, 5)  # an older file is a version-5 network without the parts it predates
+# 4: the sub-pixel refiner after the search
+ARCH_VERSION = 4
+READABLE_VERSIONS = (2, 3, 4)  # an older file is a version-4 network without the parts it predates
 
 
 @dataclass
@@ -28,7 +28,6 @@ class ModelConfig:
     cnet_width: int = 16
     fpn_detail_width: int = 0    # level-0 detail branch width; 0 = none (the shipped model, same as v2)
     refiner_width: int = 0       # sub-pixel refiner width; 0 = none (files before version 4)
-    wide_refiner_width: int = 0  # wide refiner width; 0 = none (files before version 5)
     version: int = ARCH_VERSION
 
     def to_dict(self) -> dict:
@@ -44,13 +43,12 @@ class ModelConfig:
                            ernet_widths=tuple(tuple(w) for w in d["ernet_widths"]),
                            ernet_groups=tuple(d["ernet_groups"]), cnet_width=int(d["cnet_width"]),
                            fpn_detail_width=int(d.get("fpn_detail_width", 0)),
-                           refiner_width=int(d.get("refiner_width", 0)),
-                           wide_refiner_width=int(d.get("wide_refiner_width", 0)), version=int(d["version"]))
+                           refiner_width=int(d.get("refiner_width", 0)), version=int(d["version"]))
 
 
 class DelsNet(nn.Module):
-    """Holds fpn, ernets[j] for levels j = 0 (full), 1 (half), 2 (quarter), cnet, and the refiners
-    wide_refiner and refiner (each None without one)."""
+    """Holds fpn, ernets[j] for levels j = 0 (full), 1 (half), 2 (quarter), cnet, and refiner
+    (None without one)."""
 
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
@@ -60,14 +58,8 @@ class DelsNet(nn.Module):
         self.ernets = nn.ModuleList([
             ERNet(c.feature_widths[j], c.k, c.ernet_widths[j], c.ernet_groups[j]) for j in range(3)])
         self.cnet = CNet(c.cnet_width)
-        self.refiner = (LineRefiner(c.feature_widths[0], c.refiner_width)
+        self.refiner = (SubpixelRefiner(c.feature_widths[0], c.refiner_width)
                         if c.refiner_width else None)
-        self.wide_refiner = (LineRefiner(c.feature_widths[0], c.wide_refiner_width, sample_step=WIDE_STEP, peak=True)
-                             if c.wide_refiner_width else None)
-
-    def refiners(self) -> list[LineRefiner]:
-        """The refiners in the order they run: the wide one, then the sub-pixel one."""
-        return [r for r in (self.wide_refiner, self.refiner) if r is not None]
 
 
-__all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "LineRefiner", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]
+__all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "SubpixelRefiner", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]

@@ -1,22 +1,16 @@
-"""Line refiners (our additions): where along the epipolar line, near the search's final estimate,
-the match lies.
+"""Sub-pixel refiner (our addition, architecture v4): where along the epipolar line, within
+±3 px of the search's final estimate, the match lies.
 
 The search ends in a partition 1 px wide at level 0, and the ER-Net picks the right one only about
 a third of the time: ±1 px is several percent of depth wherever the disparity is small (MODEL.md,
-"Where the pixels are lost"), and a fifth of its estimates are 2.5–12 px off. A refiner looks once
-more, with features of its own: the level-0 FPN features are 8 channels made unit-length, which keeps
-what partitions 1 px wide need and little of the texture's contrast. Its own features are three
-convolutions on the image beside those FPN features, computed once per view. It samples the
-source's 25 times around the estimate (the ER-Net's line sampling), and feeds their group
-correlation with the reference feature and the in-image mask to a few dilated convolutions, which
-pool the evidence of the neighbouring pixels, and 25 logits, one per sample position.
-
-Two of them run after the search, changing only the reported estimate, like the sub-partition offset:
-- the wide refiner (architecture v5): samples 1 px apart, ±12 px; it reads the most likely position
-  and its neighbours (a local soft-argmax, since far positions may compete), trained with the
-  cross-entropy of the true position;
-- the sub-pixel refiner (architecture v4): samples 0.25 px apart, ±3 px; a soft-argmax over all 25,
-  trained with the L1 of the offset.
+"Where the pixels are lost"). The refiner looks once more, with features of its own: the level-0 FPN features are 8 channels
+made unit-length, which keeps what partitions 1 px wide need and little of the texture's contrast.
+Its own features are three convolutions on the image beside those FPN features, computed once per
+view. It samples the source's 25 times, 0.25 px apart around the estimate (the ER-Net's line
+sampling with δ = 0.5 px), and feeds their group correlation with the reference feature and the
+in-image mask to a few dilated convolutions, which pool the evidence of the neighbouring pixels,
+and a soft-argmax over the 25 positions. It runs after the search and changes only the reported
+estimate, like the sub-partition offset.
 """
 from __future__ import annotations
 
@@ -26,9 +20,8 @@ import torch.nn.functional as F
 
 from .ernet import NUM_SAMPLES, LineLevel
 
-SAMPLE_STEP = 0.25                      # px between the sub-pixel refiner's samples
+SAMPLE_STEP = 0.25                      # px between the samples
 REACH = (NUM_SAMPLES - 1) / 2 * SAMPLE_STEP  # ±3 px
-WIDE_STEP = 1.0                         # px between the wide refiner's samples: ±12 px
 
 
 def _conv(cin: int, cout: int, dilation: int = 1) -> nn.Sequential:
@@ -36,31 +29,13 @@ def _conv(cin: int, cout: int, dilation: int = 1) -> nn.Sequential:
                          nn.LeakyReLU(0.1, inplace=True))
 
 
-def peak_offset(logits: torch.Tensor, step: float) -> torch.Tensor:
-    """The most likely sample position moved towards its likelier neighbour (px), [B, H, W]."""
-    p = torch.softmax(logits, 1)
-    n = p.shape[1]
-    best = p.argmax(1, keepdim=True)
-    left = torch.gather(p, 1, (best - 1).clamp(0, n - 1))
-    mid = torch.gather(p, 1, best)
-    right = torch.gather(p, 1, (best + 1).clamp(0, n - 1))
-    sub = ((right - left) / (left + mid + right)).clamp(-0.5, 0.5)
-    return ((best.to(p.dtype) - (n - 1) / 2 + sub) * step)[:, 0]
-
-
-class LineRefiner(nn.Module):
+class SubpixelRefiner(nn.Module):
     """features(image, f0) -> the refiner's unit-length features of a view, [B, C, H, W];
     forward(ref_feat, src_feat, center [B,2,H,W], direction [B,2,H,W]) -> (offset [B,H,W] in px
-    along the direction, within ±reach; logits [B, 25, H, W]).
-    sample_step: px between the 25 samples; peak: read the offset at the most likely sample
-    (`peak_offset`) instead of the soft-argmax over all of them."""
+    along the direction, within ±REACH; logits [B, 25, H, W])."""
 
-    def __init__(self, fpn_ch: int, width: int = 32, feat_ch: int = 16, groups: int = 8,
-                 sample_step: float = SAMPLE_STEP, peak: bool = False):
+    def __init__(self, fpn_ch: int, width: int = 32, feat_ch: int = 16, groups: int = 8):
         super().__init__()
-        self.sample_step = sample_step
-        self.reach = (NUM_SAMPLES - 1) / 2 * sample_step
-        self.peak = peak
         self.feat = nn.Sequential(_conv(3 + fpn_ch, feat_ch), _conv(feat_ch, feat_ch),
                                   nn.Conv2d(feat_ch, feat_ch, 3, padding=1))
         self.line = LineLevel(feat_ch, groups, width)
@@ -73,7 +48,7 @@ class LineRefiner(nn.Module):
         # the correlation profile goes straight to the logits, as in the ER-Net: the best-matching
         # sample wins from the first step, and the convolutions learn the corrections
         self.prior_gain = nn.Parameter(torch.tensor(5.0))
-        steps = (torch.arange(NUM_SAMPLES, dtype=torch.float32) - (NUM_SAMPLES - 1) / 2) * sample_step
+        steps = (torch.arange(NUM_SAMPLES, dtype=torch.float32) - (NUM_SAMPLES - 1) / 2) * SAMPLE_STEP
         self.register_buffer("steps", steps, persistent=False)
 
     def features(self, image: torch.Tensor, f0: torch.Tensor) -> torch.Tensor:
@@ -85,34 +60,16 @@ class LineRefiner(nn.Module):
 
     def forward(self, ref_feat, src_feat, center, direction):
         B, _, H, W = center.shape
-        delta = torch.full((B, H, W), 2 * self.sample_step, device=center.device, dtype=center.dtype)
+        delta = torch.full((B, H, W), 2 * SAMPLE_STEP, device=center.device, dtype=center.dtype)
         y, profile = self.line(ref_feat, src_feat, center, direction, delta)
         x = self.body(self.act(y + self.ctx(ref_feat)))
         logits = self.head(x) + self.prior_gain * profile.permute(0, 3, 1, 2)
-        if self.peak:
-            return peak_offset(logits, self.sample_step), logits
         offset = (torch.softmax(logits, 1) * self.steps.view(1, -1, 1, 1)).sum(1)
         return offset, logits
 
 
 def refiner_loss(offset: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The sub-pixel refiner's loss: the mean L1 between the refined offset and the true one (px)
-    over `mask`, the pixels whose true match lies inside its reach (beyond it there is nothing to see)."""
+    """Mean L1 between the refined offset and the true one (px) over `mask`: the pixels whose true
+    match lies inside the refiner's reach (beyond it there is nothing to see)."""
     m = mask & (target.abs() < REACH - SAMPLE_STEP)
     return (F.l1_loss(offset, target, reduction="none") * m).sum() / m.sum().clamp_min(1)
-
-
-def wide_refiner_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
-                      step: float = WIDE_STEP) -> torch.Tensor:
-    """The wide refiner's loss: the cross-entropy of the true position (px from the estimate), shared
-    between the two samples around it in proportion to its distance from each, over the pixels of
-    `mask` whose true match lies inside the reach."""
-    n = logits.shape[1]
-    pos = target / step + (n - 1) / 2                 # the true position in samples
-    m = mask & (pos >= 0) & (pos < n - 1)
-    pos = torch.where(m, pos, torch.zeros_like(pos))
-    lo = pos.floor().long()
-    w = (pos - lo.to(pos.dtype)).unsqueeze(1)
-    logp = torch.log_softmax(logits, 1)
-    ce = -((1 - w) * torch.gather(logp, 1, lo[:, None]) + w * torch.gather(logp, 1, (lo + 1)[:, None]))[:, 0]
-    return (ce * m).sum() / m.sum().clamp_min(1)
