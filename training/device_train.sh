@@ -18,7 +18,7 @@ BATCH=${BATCH:-16}
 WORKERS=${WORKERS:-$(( $(nproc) - 2 ))}
 DEVICE=${DEVICE:-cuda}   # DEVICE=cpu POOL=4 MINUTES=0.2 BATCH=1 WORKERS=1: a smoke test of this script anywhere
 POOL=${POOL:-64}
-EXTRA=${EXTRA:-}         # more training flags, e.g. EXTRA=--refiner-only trains the sub-pixel refiner alone
+EXTRA=${EXTRA:-}         # more training flags, e.g. EXTRA='--refiner-only --pose-noise 0' trains the sub-pixel refiner alone (exact cameras, MODEL.md session 19)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true
 python3 - <<'EOF'
 import numpy, torch, skimage
