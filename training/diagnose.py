@@ -75,9 +75,10 @@ def diagnose_pair(net, ref_feats, src_feats, lines, gt: np.ndarray, opts) -> dic
     return out
 
 
-def _pairs(net, scenes, num_sources: int, max_size: int):
+def _pairs(net, scenes, num_sources: int, max_size: int, refiner: bool = True):
     """(reference features, source features, prepared ref, prepared source, initial depth, gt) per
-    pair, views processed as the pipeline does (`prepare_view`) and the ground truth taken to size."""
+    pair, views processed as the pipeline does (`prepare_view`) and the ground truth taken to size;
+    refiner=False leaves out the refiner's features (a --no-refiner run)."""
     from dels_blender.core.estimate import ViewFeatures
     from dels_blender.core.initial_depth import initial_depth
     from dels_blender.core.io.images import prepare_view
@@ -89,10 +90,10 @@ def _pairs(net, scenes, num_sources: int, max_size: int):
             d0 = initial_depth(scene.view(ref_name), scene)
             ref = prepare_view(scene.view(ref_name), max_size)
             gt = gt_at(gt, (ref.height, ref.width))
-            fr = ViewFeatures.compute(net, image_tensor(ref, "cpu"))
+            fr = ViewFeatures.compute(net, image_tensor(ref, "cpu"), refiner)
             for s in select_sources(scene, ref_name, num_sources):
                 src = prepare_view(scene.view(s), max_size)
-                yield fr, ViewFeatures.compute(net, image_tensor(src, "cpu")), ref, src, d0, gt
+                yield fr, ViewFeatures.compute(net, image_tensor(src, "cpu"), refiner), ref, src, d0, gt
 
 
 def _lines(ref, src, d0, cam_from_world_src=None):
@@ -116,7 +117,7 @@ def camera_error_curve(net, scenes, num_sources: int, pixels, opts, max_size: in
     ca2_match = {float(p): [] for p in pixels}
 
     with torch.no_grad():
-        for fr, fs, ref, src, d0, gt in _pairs(net, scenes, num_sources, max_size):
+        for fr, fs, ref, src, d0, gt in _pairs(net, scenes, num_sources, max_size, opts.refiner):
             for px in ca2:
                 T = turn_camera(src.cam_from_world, src.K, rng.normal(size=3), px) if px else src.cam_from_world
                 res, _ = estimate_depth(net, fr, fs, _lines(ref, src, d0, T), opts)
@@ -140,7 +141,7 @@ def diagnose(net, scenes, num_sources: int, opts, max_size: int = 0) -> dict:
     ca2: dict[str, list] = {k: [] for k in RUNS}
     levels: dict[str, np.ndarray] = {}
     with torch.no_grad():
-        for fr, fs, ref, src, d0, gt in _pairs(net, scenes, num_sources, max_size):
+        for fr, fs, ref, src, d0, gt in _pairs(net, scenes, num_sources, max_size, opts.refiner):
             r = diagnose_pair(net, fr, fs, _lines(ref, src, d0), gt, opts)
             for k, v in r["ca2"].items():
                 ca2[k].append(v)

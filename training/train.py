@@ -174,10 +174,7 @@ def batch_features(net: DelsNet, batch: dict, refiner: bool = True) -> tuple[Vie
     BatchNorm layers see these passes: training.average measures their statistics the same way)."""
     B = batch["ref"].shape[0]
     if batch["src"].shape == batch["ref"].shape:  # one FPN pass for both
-        feats = ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0), refiner)
-        r = feats.refine
-        return (ViewFeatures([[x[:B] for x in p] for p in feats.pyr], None if r is None else r[:B]),
-                ViewFeatures([[x[B:] for x in p] for p in feats.pyr], None if r is None else r[B:]))
+        return ViewFeatures.compute(net, torch.cat([batch["ref"], batch["src"]], 0), refiner).split(B)
     # a cropped reference, whole sources
     return ViewFeatures.compute(net, batch["ref"], refiner), ViewFeatures.compute(net, batch["src"], refiner)
 

@@ -32,6 +32,12 @@ class ViewFeatures:
         refine = net.refiner.features(image, pyr[0][0]) if refiner and net.refiner is not None else None
         return ViewFeatures(pyr, refine)
 
+    def split(self, n: int) -> tuple["ViewFeatures", "ViewFeatures"]:
+        """The features of a stacked batch as (its first n views, the rest): one FPN pass for two sets."""
+        r = self.refine
+        return (ViewFeatures([[x[:n] for x in p] for p in self.pyr], None if r is None else r[:n]),
+                ViewFeatures([[x[n:] for x in p] for p in self.pyr], None if r is None else r[n:]))
+
 
 def level_lines(K_ref: torch.Tensor, K_src: torch.Tensor, cam_ref: torch.Tensor, cam_src: torch.Tensor,
                 size_ref: tuple[int, int], depth0: torch.Tensor,

@@ -22,10 +22,7 @@ def _run(net, device="cpu", W=64, H=48, record=False, opts=None):
     torch.manual_seed(1)
     img = torch.rand(2, 3, H, W, device=device)
     K, Tr, Ts = (x.to(device) for x in _pair(W, H))
-    f = ViewFeatures.compute(net, img)
-    r = f.refine
-    ref = ViewFeatures([[x[:1] for x in p] for p in f.pyr], None if r is None else r[:1])
-    src = ViewFeatures([[x[1:] for x in p] for p in f.pyr], None if r is None else r[1:])
+    ref, src = ViewFeatures.compute(net, img).split(1)
     lines = level_lines(K, K, Tr, Ts, (H, W), torch.tensor([4.0], dtype=torch.float64, device=device))
     return estimate_depth(net, ref, src, lines, opts or SearchOptions(), record=record)
 
