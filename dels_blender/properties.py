@@ -31,6 +31,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Learned Refiner", default=True,
         description="Let the weights' sub-pixel refiner move each depth once more after the search "
                     "(where the weights have one); off: the search's own estimate")
+    propagation: BoolProperty(
+        name="Learned Propagation", default=True,
+        description="Let the weights' propagation net correct each view's fused depth from its neighbourhood "
+                    "(where the weights have one); off: the fused depth as the search left it")
     coherent_fusion: BoolProperty(
         name="Coherent Fusion", default=True,
         description="Of each view's per-source depths prefer those that agree with their neighbourhood; "
@@ -90,7 +94,7 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
                                  subpartition=self.subpartition, refiner=self.refiner),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
-                                 coherent=self.coherent_fusion),
+                                 coherent=self.coherent_fusion, propagate=self.propagation),
         )
 
 

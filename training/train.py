@@ -43,7 +43,7 @@ from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, lev
 from dels_blender.core.models import DelsNet, ModelConfig
 from dels_blender.core.models.refiner import REACH, SAMPLE_STEP, refiner_loss
 from dels_blender.core.search import partition_labels
-from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights
+from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights, weights_info
 
 from .pairs import level_depths, make_batch, sample_pair
 
@@ -247,8 +247,8 @@ def refiner_step(net: DelsNet, batch: dict):
 
 
 def er_parameter_names(net: DelsNet) -> list[str]:
-    """The parameters opt_er optimises, in its order (everything but the C-Net and the refiner)."""
-    return [n for n, _ in net.named_parameters() if not n.startswith(("cnet.", "refiner."))]
+    """The parameters opt_er optimises, in its order (everything but the C-Net, the refiner and the propagation net)."""
+    return [n for n, _ in net.named_parameters() if not n.startswith(("cnet.", "refiner.", "propagation."))]
 
 
 def _grown(net: DelsNet, part: str, version: int, **cfg_changes) -> DelsNet:
@@ -326,6 +326,8 @@ def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_p
 
 def save_all(net, opt_er, opt_c, state, info: dict, weights: str = BUNDLED, state_path: str = STATE, opt_r=None):
     os.makedirs(os.path.dirname(os.path.abspath(state_path)), exist_ok=True)
+    if os.path.isfile(weights):  # the propagation net's record (train_propagation) stays with its tensors
+        info = {**{k: v for k, v in weights_info(weights).items() if k.startswith("propagation")}, **info}
     save_weights(net, weights, info)
     tmp = state_path + ".tmp"
     extra = {"opt_r": opt_r.state_dict()} if opt_r is not None else {}

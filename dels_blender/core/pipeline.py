@@ -17,6 +17,7 @@ from .fusion import fuse_candidates, fuse_views, view_points
 from .initial_depth import initial_depth
 from .io.images import prepare_view
 from .models import DelsNet
+from .models.propagation import propagate
 from .results import PointCloud, ReconstructionResult, ViewResult
 from .scene import Scene, View
 from .view_selection import select_sources
@@ -180,6 +181,9 @@ def reconstruct(scene: Scene, config: DelsConfig,
                                      torch.stack(cand_v), fo.omega, fo.eta,
                                      coherence=fo.coherence_weight if fo.coherent else 0.0,
                                      radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
+            if fo.propagate and net.propagation is not None:
+                fd, fc = (x[0] for x in propagate(net.propagation, image_tensor(ref, device), fd[None], fc[None],
+                                                  torch.stack(cand_d)[None], torch.stack(cand_v)[None]))
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()
             confm = fc.float().cpu().numpy()

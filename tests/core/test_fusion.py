@@ -111,6 +111,36 @@ def test_pipeline_fuses_each_view_by_its_fusion_options(tmp_path):
     assert not np.array_equal(fused[True], fused[False])    # the two rules differ on random weights
 
 
+def test_pipeline_propagates_each_fused_view_where_the_weights_have_the_net():
+    """With a propagation net in the weights the per-view depth and confidence are propagate() of the
+    fused ones (the view's image and candidates its other inputs); FusionOptions(propagate=False)
+    leaves the fused map as it was."""
+    import dataclasses
+    from dels_blender.core.config import DelsConfig, SearchOptions
+    from dels_blender.core.models import DelsNet, ModelConfig
+    from dels_blender.core.models.propagation import propagate
+    from dels_blender.core.pipeline import reconstruct
+    from training.evaluate import validation_scenes
+    scene, gts = next(validation_scenes(1, 96, 72))
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig(propagation_width=8)).eval()
+    with torch.no_grad():   # an identity-initialised head would hide whether it ran
+        net.propagation.head.weight.normal_(0, 0.05)
+    base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
+                      search=SearchOptions(iterations=(1, 1, 2)), fusion=FusionOptions(beta=0.0, fuse_all=False))
+    off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, propagate=False)),
+                      model=net, keep_candidates=True).views[0]
+    on = reconstruct(scene, base, model=net).views[0]
+    cand = torch.stack([torch.from_numpy(c["depth"]) for c in off.candidates])[None]
+    image = torch.from_numpy(off.image).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        D, C = propagate(net.propagation, image, torch.from_numpy(off.depth)[None], torch.from_numpy(off.confidence)[None],
+                         cand, cand > 0)
+    assert np.allclose(on.depth, D[0].numpy(), rtol=1e-5) and np.allclose(on.confidence, C[0].numpy(), atol=1e-5)
+    assert not np.allclose(on.depth, off.depth)
+    assert ((on.depth > 0) == (off.depth > 0)).all()
+
+
 def _plane_views(n=3, W=64, H=48):
     K = intrinsics(W, H)
     n_w = np.array([0.0, 0.0, 1.0])

@@ -212,3 +212,65 @@ def test_the_refiner_finds_a_shift_it_can_see():
         off, _ = r(ref_f, src_f, center, direction)
     inner = off[0, 4:-4, 8:-8]
     assert (inner - shift).abs().median() < 0.3       # handed: 1.25 px off
+
+
+def _fusion_inputs(H=45, W=70, seed=0):
+    """A fused map of a tilted plane with a few wrong patches, three candidates and an image."""
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    depth = 3.0 + 0.01 * xs + 0.02 * ys
+    cand = depth.expand(3, H, W).clone() * (1 + 0.05 * torch.rand(3, H, W, generator=g, dtype=torch.float64))
+    depth = depth.clone()
+    depth[5:10, 5:12] *= 1.5
+    depth[0, :] = 0                                    # no estimate in the first row
+    conf = torch.rand(H, W, generator=g, dtype=torch.float64) * (depth > 0)
+    image = torch.rand(1, 3, H, W, generator=g)
+    return image, depth[None], conf[None], cand[None], (cand > 0)[None]
+
+
+def test_a_grown_propagation_net_starts_as_the_identity_and_round_trips(tmp_path):
+    """v5: a fresh propagation net returns the fused depth and confidence it was given, at any size;
+    a file with one is version 5 and comes back with it; a v4 file still loads without one."""
+    from dels_blender.core.models.propagation import propagate
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig(refiner_width=8, propagation_width=8)).eval()
+    image, depth, conf, cand, cv = _fusion_inputs()
+    with torch.no_grad():
+        d, c = propagate(net.propagation, image, depth, conf, cand, cv)
+    assert d.shape == depth.shape and d.dtype == depth.dtype and c.dtype == conf.dtype
+    ok = depth > 0
+    assert torch.allclose(d[ok], depth[ok], rtol=1e-5) and torch.allclose(c[ok], conf[ok].clamp(1e-4, 1 - 1e-4), atol=1e-5)
+    assert (d[~ok] == 0).all() and (c[~ok] == 0).all()
+    p = str(tmp_path / "w5.safetensors")
+    save_weights(net, p)
+    back = load_weights(p)
+    assert back.cfg.version == 5 and back.cfg.propagation_width == 8 and back.propagation is not None
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, back.state_dict()[k]), k
+    v4 = DelsNet(ModelConfig(refiner_width=8, version=4))
+    q = str(tmp_path / "w4.safetensors")
+    save_weights(v4, q)
+    assert load_weights(q).propagation is None
+
+
+def test_propagation_learns_to_smooth_a_noisy_plane():
+    """propagation_loss trains the net: on a plane measured with ±4 % noise, 150 steps take the
+    share within 2 % up by more than 10 points (a surface's neighbours say where it is)."""
+    from dels_blender.core.models.propagation import PropagationNet, propagation_loss
+    torch.manual_seed(0)
+    H, W = 48, 64
+    g = torch.Generator().manual_seed(0)
+    gt = (3.0 + 0.01 * torch.arange(W * 1.0) + 0.02 * torch.arange(H * 1.0)[:, None])[None]
+    depth = gt * (1 + 0.04 * (2 * torch.rand(1, H, W, generator=g) - 1))
+    cand = depth.expand(1, 3, H, W).clone()
+    conf, image = torch.full((1, H, W), 0.5), torch.rand(1, 3, H, W, generator=g)
+    net = PropagationNet(8)
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    first = None
+    for _ in range(150):
+        loss, st = propagation_loss(net, image, depth, conf, cand, cand > 0, gt)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first or st
+    assert st["l1"] < 0.95 * first["l1"] and st["within2_after"] > st["within2_before"] + 0.1

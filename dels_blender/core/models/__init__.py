@@ -1,5 +1,5 @@
 """The learned parts of DELS-MVS: feature pyramid, one ER-Net per level, C-Net, and the optional
-sub-pixel refiner (our addition)."""
+sub-pixel refiner and propagation net (our additions)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, asdict
@@ -9,12 +9,13 @@ import torch.nn as nn
 from .cnet import CNet
 from .ernet import ERNet, sample_along_line
 from .fpn import FeaturePyramid
+from .propagation import PropagationNet
 from .refiner import SubpixelRefiner
 
 # 2: correlation-profile skip to the partition logits; 3: level-0 detail branch in the FPN;
-# 4: the sub-pixel refiner after the search
-ARCH_VERSION = 4
-READABLE_VERSIONS = (2, 3, 4)  # an older file is a version-4 network without the parts it predates
+# 4: the sub-pixel refiner after the search; 5: the propagation net on the fused depth map
+ARCH_VERSION = 5
+READABLE_VERSIONS = (2, 3, 4, 5)  # an older file is a version-5 network without the parts it predates
 
 
 @dataclass
@@ -28,6 +29,7 @@ class ModelConfig:
     cnet_width: int = 16
     fpn_detail_width: int = 0    # level-0 detail branch width; 0 = none (the shipped model, same as v2)
     refiner_width: int = 0       # sub-pixel refiner width; 0 = none (files before version 4)
+    propagation_width: int = 0   # propagation net width; 0 = none (files before version 5)
     version: int = ARCH_VERSION
 
     def to_dict(self) -> dict:
@@ -43,12 +45,13 @@ class ModelConfig:
                            ernet_widths=tuple(tuple(w) for w in d["ernet_widths"]),
                            ernet_groups=tuple(d["ernet_groups"]), cnet_width=int(d["cnet_width"]),
                            fpn_detail_width=int(d.get("fpn_detail_width", 0)),
-                           refiner_width=int(d.get("refiner_width", 0)), version=int(d["version"]))
+                           refiner_width=int(d.get("refiner_width", 0)),
+                           propagation_width=int(d.get("propagation_width", 0)), version=int(d["version"]))
 
 
 class DelsNet(nn.Module):
-    """Holds fpn, ernets[j] for levels j = 0 (full), 1 (half), 2 (quarter), cnet, and refiner
-    (None without one)."""
+    """Holds fpn, ernets[j] for levels j = 0 (full), 1 (half), 2 (quarter), cnet, refiner and
+    propagation (None without one)."""
 
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
@@ -60,6 +63,7 @@ class DelsNet(nn.Module):
         self.cnet = CNet(c.cnet_width)
         self.refiner = (SubpixelRefiner(c.feature_widths[0], c.refiner_width)
                         if c.refiner_width else None)
+        self.propagation = PropagationNet(c.propagation_width) if c.propagation_width else None
 
 
-__all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "SubpixelRefiner", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]
+__all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "SubpixelRefiner", "PropagationNet", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]

@@ -1,0 +1,193 @@
+"""Train the propagation net (architecture v5) on cached fusions; resumable from the committed checkpoint.
+
+    python -m training.fusion_cache --out DATA --count 200                 # the data (not committed)
+    python -m training.train_propagation --data DATA --minutes 30          # continue training
+    python -m training.train_propagation --data DATA --grow 16 --minutes 30  # add the net to a v4 file
+
+Everything else in the weights file stays frozen: the net learns on what the shipped search and
+fusion produce. Per step a batch of random crops (random horizontal flips) of the cached 640x480
+fusions; the loss is propagation.propagation_loss. Every file whose seed ends in 0 is held out and
+scored whole every --eval-every steps (share of ground-truth pixels within 2 % before and after).
+Ctrl-C or SIGTERM saves weights and optimiser state of the last step and exits. The optimiser state
+and step counter go to training/checkpoint/propagation_state.pt (the ER-Net's train_state.pt is
+left alone).
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+from dels_blender.core.models.propagation import propagation_loss
+from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights, weights_info
+
+from .train import _StopRequest, _grown
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+STATE = os.path.join(HERE, "checkpoint", "propagation_state.pt")
+LOG = os.path.join(HERE, "logs", "propagation.jsonl")
+
+
+def load_fusion(path: str, sources: int = 4) -> dict:
+    """One cached fusion; the candidates padded with empty maps to `sources` (a scene where the
+    selection skipped a source has fewer), so that any files batch together."""
+    z = np.load(path)
+    s = {k: z[k] for k in ("image", "depth", "confidence", "cand_depth", "cand_confidence", "gt")}
+    for k in ("cand_depth", "cand_confidence"):
+        pad = sources - s[k].shape[0]
+        if pad > 0:
+            s[k] = np.concatenate([s[k], np.zeros((pad, *s[k].shape[1:]), s[k].dtype)])
+    return s | {"seed": int(z["seed"])}
+
+
+def as_batch(samples: list[dict], device) -> dict:
+    """numpy fusions of the same size -> the tensors propagation_loss takes."""
+    t = lambda k, dt=torch.float32: torch.as_tensor(np.stack([s[k] for s in samples])).to(device, dt)  # noqa: E731
+    depth = t("depth")
+    cand = t("cand_depth")
+    return dict(image=t("image").permute(0, 3, 1, 2) / 255.0, depth=depth, confidence=t("confidence"),
+                cand_depth=cand, cand_valid=cand > 0, gt=t("gt"))
+
+
+def random_crop(s: dict, h: int, w: int, rng) -> dict:
+    H, W = s["depth"].shape
+    y, x = rng.integers(0, H - h + 1), rng.integers(0, W - w + 1)
+    flip = rng.random() < 0.5
+    out = {}
+    for k in ("image", "depth", "confidence", "cand_depth", "cand_confidence", "gt"):
+        a = s[k][..., y:y + h, x:x + w] if k != "image" else s[k][y:y + h, x:x + w]
+        if flip:
+            a = a[..., ::-1] if k != "image" else a[:, ::-1]
+        out[k] = np.ascontiguousarray(a)
+    return out
+
+
+def held_out_scores(net, samples: list[dict], device) -> dict:
+    """Whole-map share within 2 % before / after and the loss, averaged over the held-out fusions."""
+    rows = []
+    with torch.no_grad():
+        for s in samples:
+            b = as_batch([s], device)
+            loss, st = propagation_loss(net.propagation, b["image"], b["depth"], b["confidence"], b["cand_depth"],
+                                        b["cand_valid"], b["gt"])
+            rows.append(st)
+    return {f"val_{k}": round(float(np.mean([r[k] for r in rows])), 4) for k in rows[0]} if rows else {}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="folder of training.fusion_cache files")
+    ap.add_argument("--weights", default=BUNDLED)
+    ap.add_argument("--state", default=STATE)
+    ap.add_argument("--log", default=LOG)
+    ap.add_argument("--grow", type=int, default=0, metavar="WIDTH", help="add a propagation net of this width")
+    ap.add_argument("--minutes", type=float, default=0)
+    ap.add_argument("--steps", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--crop", default="256x320", help="HxW")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--save-every", type=int, default=100)
+    ap.add_argument("--eval-every", type=int, default=200)
+    ap.add_argument("--rescan-every", type=int, default=0, help="load new files of --data every N steps (0: never)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    net = load_weights(args.weights, device)
+    if net.propagation is None:
+        if not args.grow:
+            print("the weights have no propagation net: add one with --grow WIDTH", file=sys.stderr)
+            return 2
+        torch.manual_seed(0)
+        net = _grown(net, "propagation.", 5, propagation_width=args.grow)
+        print(f"grew a propagation net of width {args.grow} (architecture v{net.cfg.version})")
+    net.eval()
+    net.propagation.train()
+    opt = torch.optim.Adam(net.propagation.parameters(), lr=args.lr)
+    state = {"propagation_step": 0, "propagation_seconds": 0.0}
+    if os.path.isfile(args.state):
+        st = torch.load(args.state, map_location=device, weights_only=True)
+        opt.load_state_dict(st["opt_p"])
+        state.update({k: st[k] for k in state if k in st})
+        for g in opt.param_groups:
+            g["lr"] = args.lr
+    loaded: dict[str, dict] = {}
+    train, held = [], []
+
+    def rescan():
+        """Load the fusions not yet loaded (fusion_cache may still be writing more beside the run)."""
+        for f in sorted(glob.glob(os.path.join(args.data, "fusion_*.npz"))):
+            if f not in loaded:
+                loaded[f] = s = load_fusion(f)
+                (held if s["seed"] % 10 == 0 else train).append(s)
+
+    rescan()
+    if not train:
+        print(f"no training fusions in {args.data}", file=sys.stderr)
+        return 2
+    print(f"{len(train)} training and {len(held)} held-out fusions", flush=True)
+    h, w = (int(x) for x in args.crop.split("x"))
+    rng = np.random.default_rng(state["propagation_step"] * 7919 + 3)
+    info = weights_info(args.weights)
+
+    def save():
+        os.makedirs(os.path.dirname(os.path.abspath(args.state)), exist_ok=True)
+        info.update(propagation_steps=state["propagation_step"],
+                    propagation_hours=round(state["propagation_seconds"] / 3600, 3),
+                    propagation_data=f"training.fusion_cache ({len(train)} training scenes at the last save)")
+        save_weights(net, args.weights, info)
+        tmp = args.state + ".tmp"
+        torch.save({"opt_p": opt.state_dict(), **state}, tmp)
+        os.replace(tmp, args.state)
+
+    os.makedirs(os.path.dirname(os.path.abspath(args.log)), exist_ok=True)
+    t_start, done, hist = time.time(), 0, []
+    with _StopRequest() as stop:
+        while not stop.requested:
+            if (args.minutes and time.time() - t_start > args.minutes * 60) or (args.steps and done >= args.steps) \
+                    or not (args.minutes or args.steps):
+                break
+            t0 = time.time()
+            b = as_batch([random_crop(train[i], h, w, rng) for i in rng.integers(0, len(train), args.batch)], device)
+            loss, st = propagation_loss(net.propagation, b["image"], b["depth"], b["confidence"], b["cand_depth"],
+                                        b["cand_valid"], b["gt"])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.propagation.parameters(), 5.0)
+            opt.step()
+            state["propagation_step"] += 1
+            state["propagation_seconds"] += time.time() - t0
+            done += 1
+            hist.append(st)
+            if done % 20 == 0:
+                line = {"step": state["propagation_step"], "hours": round(state["propagation_seconds"] / 3600, 3),
+                        **{k: round(float(np.mean([x[k] for x in hist[-20:]])), 4) for k in st}}
+                if done % args.eval_every == 0:
+                    net.propagation.eval()
+                    line.update(held_out_scores(net, held, device))
+                    net.propagation.train()
+                print(json.dumps(line), flush=True)
+                with open(args.log, "a") as f:
+                    f.write(json.dumps(line) + "\n")
+            if args.rescan_every and done % args.rescan_every == 0:
+                n = len(loaded)
+                rescan()
+                if len(loaded) > n:
+                    print(f"{len(train)} training and {len(held)} held-out fusions", flush=True)
+            if done % args.save_every == 0:
+                save()
+    save()
+    print(f"saved propagation step {state['propagation_step']}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
