@@ -239,7 +239,7 @@ def test_a_grown_propagation_net_starts_as_the_identity_and_round_trips(tmp_path
         d, c = propagate(net.propagation, image, depth, conf, cand, cv)
     assert d.shape == depth.shape and d.dtype == depth.dtype and c.dtype == conf.dtype
     ok = depth > 0
-    assert torch.allclose(d[ok], depth[ok], rtol=1e-5) and torch.allclose(c[ok], conf[ok].clamp(1e-4, 1 - 1e-4), atol=1e-5)
+    assert torch.allclose(d[ok], depth[ok], rtol=5e-3) and torch.allclose(c[ok], conf[ok].clamp(1e-4, 1 - 1e-4), atol=1e-5)
     assert (d[~ok] == 0).all() and (c[~ok] == 0).all()
     p = str(tmp_path / "w5.safetensors")
     save_weights(net, p)

@@ -7,9 +7,9 @@ This small U-Net reads, per reference, the image, the fused depth (log depth les
 the depth range does not matter), the fused confidence and two signs of how far the sources
 agree (the share of candidates within 1 % of the fused depth, the spread of their log depths), and
 sees up to 1/32 of the resolution, so a surface 20 px across far away from the pixel still counts.
-It returns a correction of the log depth and a new confidence (the probability that the corrected
-depth is within 2 % of the truth). Both heads start as the identity: a freshly grown net changes
-nothing, and training moves it from there.
+It moves each log depth towards its neighbours' (PropagationNet says how) and returns a new
+confidence, the probability that the corrected depth is within 2 % of the truth. Both start (nearly)
+as the identity: a freshly grown net changes next to nothing, and training moves it from there.
 """
 from __future__ import annotations
 
@@ -32,12 +32,12 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 def propagation_inputs(image: torch.Tensor, depth: torch.Tensor, confidence: torch.Tensor,
                        cand_depth: torch.Tensor, cand_valid: torch.Tensor):
     """image [B, 3, H, W] in 0..1, fused depth and confidence [B, H, W] (depth 0 = none), the
-    candidates' depth and valid masks [B, N, H, W] -> (inputs [B, 8, H, W], the median log depth
-    [B] the depth channel is relative to, valid [B, H, W])."""
+    candidates' depth and valid masks [B, N, H, W] -> (inputs [B, 8, H, W], the log depth less
+    its median [B, H, W] (0 where none), that median [B], valid [B, H, W])."""
     valid = depth > 0
     ld = torch.log(depth.clamp_min(1e-12)).float()
     med = torch.stack([l[v].median() if v.any() else l.new_zeros(()) for l, v in zip(ld, valid)])
-    rel = torch.where(valid, ld - med.view(-1, 1, 1), torch.zeros_like(ld)).clamp(-6, 6)
+    rel = torch.where(valid, ld - med.view(-1, 1, 1), torch.zeros_like(ld))
     cv = cand_valid & (cand_depth > 0)
     n = cv.sum(1).clamp_min(1).float()
     agree = (cv & ((cand_depth - depth.unsqueeze(1)).abs() < AGREE_TOL * depth.unsqueeze(1))).sum(1) / n
@@ -47,14 +47,33 @@ def propagation_inputs(image: torch.Tensor, depth: torch.Tensor, confidence: tor
     spread = var.sqrt().clamp(0, 1)
     im_mean = image.mean(dim=(1, 2, 3), keepdim=True)
     im_std = image.std(dim=(1, 2, 3), keepdim=True).clamp_min(1e-3)
-    x = torch.cat([(image - im_mean) / im_std, rel.unsqueeze(1), valid.unsqueeze(1).float(),
+    # the net sees the depth clamped to 400x either side of the median; the propagation moves the true one
+    x = torch.cat([(image - im_mean) / im_std, rel.clamp(-6, 6).unsqueeze(1), valid.unsqueeze(1).float(),
                    confidence.float().unsqueeze(1), agree.unsqueeze(1).float(), spread.unsqueeze(1)], 1)
-    return x, med, valid
+    return x, rel, med, valid
+
+
+def _neighbours(x: torch.Tensor, d: int, fill: float) -> torch.Tensor:
+    """x [B, 1, H, W] -> its 3x3 neighbours at dilation d, [B, 9, H, W] (centre at index 4)."""
+    H, W = x.shape[-2:]
+    P = F.pad(x, (d, d, d, d), value=fill)
+    return torch.cat([P[..., dy:dy + H, dx:dx + W] for dy in (0, d, 2 * d) for dx in (0, d, 2 * d)], 1)
 
 
 class PropagationNet(nn.Module):
-    """forward(inputs [B, 8, H, W], confidence [B, H, W]) -> (correction of the relative log depth
-    [B, H, W], confidence logit [B, H, W]); any H, W (padded inside to a multiple of 32)."""
+    """forward(inputs [B, 8, H, W], relative log depth [B, H, W], confidence [B, H, W]) -> (the corrected relative log depth
+    [B, H, W], confidence logit [B, H, W]); any H, W (padded inside to a multiple of 32).
+
+    The correction is propagation, not regression: at each of the dilations DILATIONS in turn a
+    pixel's log depth moves by a gate g in 0..1 towards a weighted mean of its 3x3 neighbours at
+    that dilation (softmax weights over the valid ones), g and weights predicted per pixel by the
+    U-Net. A depth that moves takes its neighbours' values, which are exact where they are right;
+    a regressed correction would add its own noise to every pixel, while the 2 % the metric asks is
+    the size of that noise. The gates start near 0 (the identity); together the steps reach 31 px.
+    """
+
+    DILATIONS = (1, 2, 4, 8, 16, 1)
+    GATE_INIT = -7.0   # sigmoid(-7) = 0.0009: a grown net changes depths by under 0.6 % of a jump
 
     def __init__(self, width: int = 16):
         super().__init__()
@@ -63,15 +82,18 @@ class PropagationNet(nn.Module):
         self.down = nn.ModuleList([nn.Sequential(_conv(w[i], w[i + 1], 2), _conv(w[i + 1], w[i + 1]))
                                    for i in range(5)])
         self.up = nn.ModuleList([_conv(w[i + 1] + w[i], w[i]) for i in reversed(range(5))])
-        self.head = nn.Conv2d(w[0], 2, 3, padding=1)
+        n = len(self.DILATIONS)
+        # per step 9 neighbour logits and a gate, then the confidence
+        self.head = nn.Conv2d(w[0], 10 * n + 1, 3, padding=1)
         nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
+        with torch.no_grad():
+            self.head.bias.zero_()
+            self.head.bias[9 * n:10 * n] = self.GATE_INIT
 
-    def forward(self, x: torch.Tensor, confidence: torch.Tensor):
+    def forward(self, x: torch.Tensor, rel: torch.Tensor, confidence: torch.Tensor):
         H, W = x.shape[-2:]
         ph, pw = -H % 32, -W % 32
-        x = F.pad(x, (0, pw, 0, ph), mode="replicate")
-        skips = [self.stem(x)]
+        skips = [self.stem(F.pad(x, (0, pw, 0, ph), mode="replicate"))]
         for d in self.down:
             skips.append(d(skips[-1]))
         y = skips.pop()
@@ -79,15 +101,23 @@ class PropagationNet(nn.Module):
             s = skips.pop()
             y = u(torch.cat([F.interpolate(y, size=s.shape[-2:], mode="bilinear", align_corners=False), s], 1))
         out = self.head(y)[:, :, :H, :W]
+        n = len(self.DILATIONS)
+        ld, valid = rel.unsqueeze(1).float(), x[:, 4:5]
+        for i, d in enumerate(self.DILATIONS):
+            nv = _neighbours(valid, d, 0.0)
+            w = torch.softmax(out[:, 9 * i:9 * i + 9].masked_fill(nv < 0.5, -1e4), 1)
+            mean = (w * _neighbours(ld, d, 0.0)).sum(1, keepdim=True)
+            g = torch.sigmoid(out[:, 9 * n + i:9 * n + i + 1])
+            ld = torch.where(valid > 0.5, ld + g * (mean - ld), ld)
         prior = torch.logit(confidence.float().clamp(1e-4, 1 - 1e-4))
-        return out[:, 0], prior + out[:, 1]
+        return ld[:, 0], prior + out[:, 10 * n]
 
 
 def propagate(net: PropagationNet, image, depth, confidence, cand_depth, cand_valid):
     """The corrected fused depth and its confidence, [B, H, W] each (0 where the input had none)."""
-    x, med, valid = propagation_inputs(image, depth, confidence, cand_depth, cand_valid)
-    corr, logit = net(x, confidence)
-    new = torch.exp(x[:, 3] + corr + med.view(-1, 1, 1)).to(depth.dtype)
+    x, rel, med, valid = propagation_inputs(image, depth, confidence, cand_depth, cand_valid)
+    rel, logit = net(x, rel, confidence)
+    new = torch.exp(rel + med.view(-1, 1, 1)).to(depth.dtype)
     return (torch.where(valid, new, torch.zeros_like(depth)),
             torch.where(valid, torch.sigmoid(logit).to(confidence.dtype), torch.zeros_like(confidence)))
 
@@ -96,13 +126,13 @@ def propagation_loss(net: PropagationNet, image, depth, confidence, cand_depth, 
                      conf_weight: float = 0.2):
     """Smooth L1 of the corrected log depth against the truth over the pixels with both, plus conf_weight ·
     the BCE of the confidence against "within CONFIDENT_WITHIN". -> (loss, stats dict)."""
-    x, med, valid = propagation_inputs(image, depth, confidence, cand_depth, cand_valid)
-    corr, logit = net(x, confidence)
+    x, rel, med, valid = propagation_inputs(image, depth, confidence, cand_depth, cand_valid)
+    rel, logit = net(x, rel, confidence)
     m = valid & (gt > 0)
-    pred = x[:, 3] + corr + med.view(-1, 1, 1)
+    pred = rel + med.view(-1, 1, 1)
     diff = pred - torch.log(gt.clamp_min(1e-12))
     err = diff.abs()
-    before = (x[:, 3] + med.view(-1, 1, 1) - torch.log(gt.clamp_min(1e-12))).abs()
+    before = (torch.log(depth.clamp_min(1e-12)).float() - torch.log(gt.clamp_min(1e-12))).abs()
     tol = math.log1p(CONFIDENT_WITHIN)
     good = (err < tol).float()
     # L1 with a quadratic centre of HUBER_BETA: an L1 gradient is as large at 0.1 % as at 50 % and
