@@ -5,7 +5,7 @@ import torch
 from dels_blender.core.config import SearchOptions
 from dels_blender.core.errors import DelsError
 from dels_blender.core.estimate import ViewFeatures, estimate_depth, level_lines
-from dels_blender.core.models import DelsNet, ModelConfig
+from dels_blender.core.models import ARCH_VERSION, DelsNet, ModelConfig
 from dels_blender.core.models.ernet import sample_along_line
 from dels_blender.core.weights_io import load_weights, save_weights
 from .analytic import intrinsics, look_at
@@ -163,11 +163,11 @@ def test_the_refiner_moves_only_inner_estimates_within_its_reach(tmp_path):
     from dels_blender.core.models.refiner import REACH
     torch.manual_seed(0)
     net = DelsNet(ModelConfig(refiner_width=8)).eval()
-    # a file with a refiner is version 4 and comes back with it
+    # a file with a refiner is version 4 or later (the current one when new) and comes back with it
     p = str(tmp_path / "w.safetensors")
     save_weights(net, p)
     back = load_weights(p)
-    assert back.cfg.version == 4 and back.cfg.refiner_width == 8 and back.refiner is not None
+    assert back.cfg.version == ARCH_VERSION and back.cfg.refiner_width == 8 and back.refiner is not None
     for k, v in net.state_dict().items():
         assert torch.equal(v, back.state_dict()[k]), k
     with torch.no_grad():

@@ -127,8 +127,9 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
 
     seen = []
 
-    def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None):
+    def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None, propagate=True):
         seen.append((search.iterations, coherent, refine_cameras))
+        assert propagate
         return {"ca<2%": 0.5}
 
     claim = tmp_path / "sample_metrics.json"

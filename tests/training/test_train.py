@@ -4,6 +4,7 @@ import os
 
 import torch
 
+from dels_blender.core.models import ARCH_VERSION
 from dels_blender.core.weights_io import load_weights, weights_info
 from training import train
 
@@ -172,7 +173,7 @@ def test_refiner_only_grows_and_trains_the_refiner_alone(tmp_path, capsys):
     a = load_weights(w).state_dict()
     train.main(["--refiner-only", "--grow-refiner", "8", "--steps", "3"] + common)
     net = load_weights(w)
-    assert net.cfg.version == 4 and net.cfg.refiner_width == 8
+    assert net.cfg.version == ARCH_VERSION and net.cfg.refiner_width == 8   # a fresh file is the current version
     b = net.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a), "a frozen part moved"
     assert weights_info(w)["refiner_steps"] == 3 and weights_info(w)["er_steps"] == 1
