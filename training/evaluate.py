@@ -262,17 +262,23 @@ def load_folder(root: str):
     return scene, gts
 
 
+def synth_as_scene(sc, width: int, height: int):
+    """A training.synth scene as the pipeline's Scene, its first view the reference of all the others."""
+    from dels_blender.core.scene import Scene, View
+    vs = [View(v.name, v.K, v.cam_from_world, width, height, image=v.image) for v in sc.views]
+    return Scene(vs, pairs={vs[0].name: [v.name for v in vs[1:]]})
+
+
 def validation_scenes(n: int, width: int, height: int, views: int = 5, with_sky: bool = False):
     """The first n scenes of the fixed validation split, as (Scene, {name: depth}), or with_sky as
     (Scene, {name: depth}, {name: sky mask}) (the far sky dome of outdoor scenes: a real surface
     in the renders, but one no real depth sensor or scan gives ground truth for)."""
-    from dels_blender.core.scene import Scene, View
     from training.synth import VALIDATION_SEEDS, make_scene
     for seed in list(VALIDATION_SEEDS)[:n]:
         sc = make_scene(seed, num_views=views, width=width, height=height)
-        vs = [View(v.name, v.K, v.cam_from_world, width, height, image=v.image) for v in sc.views]
-        names = [v.name for v in vs]
-        scene, gts = Scene(vs, pairs={names[0]: names[1:]}), {names[0]: sc.views[0].depth}
+        scene = synth_as_scene(sc, width, height)
+        names = scene.names()
+        gts = {names[0]: sc.views[0].depth}
         if with_sky:
             r = sc.views[0]
             yield scene, gts, {names[0]: r.sky if r.sky is not None else np.zeros(r.depth.shape, bool)}

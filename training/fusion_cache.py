@@ -23,22 +23,26 @@ import numpy as np
 FUSION_SEED0 = 8_000_000
 
 
+def fusion_path(out_dir: str, i: int) -> str:
+    """Where training scene i's fusion is cached."""
+    from training.synth import TRAIN_SEEDS
+    return os.path.join(out_dir, f"fusion_{TRAIN_SEEDS[FUSION_SEED0 + i]:08d}.npz")
+
+
 def cache_scene(i: int, net, out_dir: str, width: int = 640, height: int = 480, sources: int = 4) -> str:
     """Render training scene i, run the pipeline on it and write its fusion; -> the file's path."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     from dels_blender.core.pipeline import reconstruct
-    from dels_blender.core.scene import Scene, View
+    from training.evaluate import synth_as_scene
     from training.synth import TRAIN_SEEDS, make_scene
     seed = TRAIN_SEEDS[FUSION_SEED0 + i]
     sc = make_scene(seed, num_views=sources + 1, width=width, height=height)
-    vs = [View(v.name, v.K, v.cam_from_world, width, height, image=v.image) for v in sc.views]
-    names = [v.name for v in vs]
-    scene = Scene(vs, pairs={names[0]: names[1:]})
-    cfg = DelsConfig(num_sources=sources, max_size=0, device="cpu", refs=[names[0]], search=SearchOptions(),
+    scene = synth_as_scene(sc, width, height)
+    cfg = DelsConfig(num_sources=sources, max_size=0, device="cpu", refs=[scene.names()[0]], search=SearchOptions(),
                      fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False), refine_cameras="off")
     vr = reconstruct(scene, cfg, keep_candidates=True, model=net).views[0]
     r = sc.views[0]
-    path = os.path.join(out_dir, f"fusion_{seed:08d}.npz")
+    path = fusion_path(out_dir, i)
     tmp = path + ".partial"  # through a file object: np.savez would append .npz to the name
     with open(tmp, "wb") as f:
         np.savez(f, image=vr.image, depth=vr.depth.astype(np.float32), confidence=vr.confidence.astype(np.float16),
@@ -67,8 +71,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     net = load_weights(args.weights, "cpu").eval()
     for i in range(args.first, args.first + args.count * args.stride, args.stride):
-        from training.synth import TRAIN_SEEDS
-        if os.path.isfile(os.path.join(args.out, f"fusion_{TRAIN_SEEDS[FUSION_SEED0 + i]:08d}.npz")):
+        if os.path.isfile(fusion_path(args.out, i)):
             continue
         t = time.time()
         try:

@@ -278,6 +278,14 @@ def grow_refiner(net: DelsNet, width: int) -> DelsNet:
     return _grown(net, "refiner.", 4, refiner_width=width)
 
 
+def grow_propagation(net: DelsNet, width: int) -> DelsNet:
+    """The same network with a propagation net of `width` added (architecture v5); everything else
+    keeps its weights. Its gates start near 0, so the grown file's depths are nearly the old ones
+    until `training.train_propagation` trains it."""
+    torch.manual_seed(0)
+    return _grown(net, "propagation.", 5, propagation_width=width)
+
+
 def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) -> dict:
     """An Adam state_dict saved for parameters `old_names` re-keyed for `new_names` (by name):
     the kept parameters keep their moments, new ones start fresh."""

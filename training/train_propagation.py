@@ -27,27 +27,30 @@ import torch
 from dels_blender.core.models.propagation import propagation_loss
 from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights, weights_info
 
-from .train import _StopRequest, _grown
+from .train import _StopRequest, grow_propagation
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "checkpoint", "propagation_state.pt")
 LOG = os.path.join(HERE, "logs", "propagation.jsonl")
 
 
+# what the net reads of a cached fusion, and its ground truth (the cache holds more, for diagnosis)
+FIELDS = ("image", "depth", "confidence", "cand_depth", "gt")
+
+
 def load_fusion(path: str, sources: int = 4) -> dict:
     """One cached fusion; the candidates padded with empty maps to `sources` (a scene where the
     selection skipped a source has fewer), so that any files batch together."""
     z = np.load(path)
-    s = {k: z[k] for k in ("image", "depth", "confidence", "cand_depth", "cand_confidence", "gt")}
-    for k in ("cand_depth", "cand_confidence"):
-        pad = sources - s[k].shape[0]
-        if pad > 0:
-            s[k] = np.concatenate([s[k], np.zeros((pad, *s[k].shape[1:]), s[k].dtype)])
+    s = {k: z[k] for k in FIELDS}
+    pad = sources - s["cand_depth"].shape[0]
+    if pad > 0:
+        s["cand_depth"] = np.concatenate([s["cand_depth"], np.zeros((pad, *s["cand_depth"].shape[1:]), np.float32)])
     return s | {"seed": int(z["seed"])}
 
 
 def as_batch(samples: list[dict], device) -> dict:
-    """numpy fusions of the same size -> the tensors propagation_loss takes."""
+    """numpy fusions of the same size -> the tensors propagation_loss takes, by its argument names."""
     t = lambda k, dt=torch.float32: torch.as_tensor(np.stack([s[k] for s in samples])).to(device, dt)  # noqa: E731
     depth = t("depth")
     cand = t("cand_depth")
@@ -60,7 +63,7 @@ def random_crop(s: dict, h: int, w: int, rng) -> dict:
     y, x = rng.integers(0, H - h + 1), rng.integers(0, W - w + 1)
     flip = rng.random() < 0.5
     out = {}
-    for k in ("image", "depth", "confidence", "cand_depth", "cand_confidence", "gt"):
+    for k in FIELDS:
         a = s[k][..., y:y + h, x:x + w] if k != "image" else s[k][y:y + h, x:x + w]
         if flip:
             a = a[..., ::-1] if k != "image" else a[:, ::-1]
@@ -73,10 +76,7 @@ def held_out_scores(net, samples: list[dict], device) -> dict:
     rows = []
     with torch.no_grad():
         for s in samples:
-            b = as_batch([s], device)
-            loss, st = propagation_loss(net.propagation, b["image"], b["depth"], b["confidence"], b["cand_depth"],
-                                        b["cand_valid"], b["gt"])
-            rows.append(st)
+            rows.append(propagation_loss(net.propagation, **as_batch([s], device))[1])
     return {f"val_{k}": round(float(np.mean([r[k] for r in rows])), 4) for k in rows[0]} if rows else {}
 
 
@@ -106,8 +106,7 @@ def main(argv=None):
         if not args.grow:
             print("the weights have no propagation net: add one with --grow WIDTH", file=sys.stderr)
             return 2
-        torch.manual_seed(0)
-        net = _grown(net, "propagation.", 5, propagation_width=args.grow)
+        net = grow_propagation(net, args.grow)
         print(f"grew a propagation net of width {args.grow} (architecture v{net.cfg.version})")
     net.eval()
     net.propagation.train()
@@ -157,8 +156,7 @@ def main(argv=None):
                 break
             t0 = time.time()
             b = as_batch([random_crop(train[i], h, w, rng) for i in rng.integers(0, len(train), args.batch)], device)
-            loss, st = propagation_loss(net.propagation, b["image"], b["depth"], b["confidence"], b["cand_depth"],
-                                        b["cand_valid"], b["gt"])
+            loss, st = propagation_loss(net.propagation, **b)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.propagation.parameters(), 5.0)
