@@ -286,6 +286,59 @@ def grow_propagation(net: DelsNet, width: int) -> DelsNet:
     return _grown(net, "propagation.", 5, propagation_width=width)
 
 
+def extend_propagation(net: DelsNet, dilations: tuple[int, ...] | None = None, candidates: int | None = None,
+                       planar: bool | None = None) -> DelsNet:
+    """The same network with its propagation net extended (architecture v6): its steps to
+    `dilations`, which must hold the old steps in their order, and/or a first choice among
+    `candidates` of the sources' depths (once chosen, their number stays), and/or planar options in
+    every step. The old steps keep their head rows, the new inputs start with zero weights, the new
+    steps and choice with their gates near 0 and the planar options with a low weight, so the
+    extended file's depths are nearly the old ones until trained."""
+    from dataclasses import replace
+    old, c0, p0 = tuple(net.cfg.propagation_dilations), net.cfg.propagation_candidates, net.cfg.propagation_planar
+    dilations = old if dilations is None else tuple(int(d) for d in dilations)
+    c1 = c0 if candidates is None else int(candidates)
+    p1 = p0 if planar is None else bool(planar)
+    if c0 and c1 != c0:  # new logits would take a share of the trained choice's softmax
+        raise ValueError(f"cannot change the propagation net's candidates from {c0} to {c1}")
+    if p0 and not p1:
+        raise ValueError("cannot remove the propagation net's planar options")
+    where, j = [], 0
+    for d in old:  # the new position of each old step: the first match after the previous one
+        while j < len(dilations) and dilations[j] != d:
+            j += 1
+        if j == len(dilations):
+            raise ValueError(f"cannot grow the propagation steps {old} into {dilations}: not in that order")
+        where.append(j)
+        j += 1
+    grown = DelsNet(replace(net.cfg, version=max(net.cfg.version, 6), propagation_dilations=dilations,
+                            propagation_candidates=c1, propagation_planar=p1)).to(next(net.parameters()).device)
+    sd = net.state_dict()
+    reshaped = ("propagation.head.weight", "propagation.head.bias", "propagation.stem.0.0.weight")
+    old_t = {k: sd.pop(k) for k in reshaped}
+    missing, unexpected = grown.load_state_dict(sd, strict=False)
+    if unexpected or sorted(missing) != sorted(reshaped):
+        raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
+    n, m = len(old), len(dilations)
+    rows = [(9 * i + r, 9 * k + r) for i, k in enumerate(where) for r in range(9)]
+    rows += [(9 * n + i, 9 * m + k) for i, k in enumerate(where)] + [(10 * n, 10 * m)]
+    if c0:  # the choice's rows (c0 candidate logits and its gate) follow the confidence
+        rows += [(10 * n + 1 + r, 10 * m + 1 + r) for r in range(c0 + 1)]
+    if p0:  # then each step's 8 planar logits
+        a, b = 10 * n + 1 + (c0 + 1 if c0 else 0), 10 * m + 1 + (c1 + 1 if c1 else 0)
+        rows += [(a + 8 * i + r, b + 8 * k + r) for i, k in enumerate(where) for r in range(8)]
+    new = grown.state_dict()
+    with torch.no_grad():  # the fresh head is zero with the gates' (planar logits') bias at GATE_INIT (PLANAR_INIT); the old rows move over
+        for key in reshaped[:2]:
+            for src_row, dst_row in rows:
+                new[key][dst_row] = old_t[key][src_row]
+        # the stem's old input channels keep their weights; new candidates' channels start at 0
+        stem_old, stem_new = old_t[reshaped[2]], new[reshaped[2]]
+        stem_new.zero_()
+        stem_new[:, :stem_old.shape[1]] = stem_old
+    return grown
+
+
 def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) -> dict:
     """An Adam state_dict saved for parameters `old_names` re-keyed for `new_names` (by name):
     the kept parameters keep their moments, new ones start fresh."""

@@ -27,7 +27,7 @@ import torch
 from dels_blender.core.models.propagation import propagation_loss
 from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights, weights_info
 
-from .train import _StopRequest, grow_propagation
+from .train import _StopRequest, extend_propagation, grow_propagation
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "checkpoint", "propagation_state.pt")
@@ -35,7 +35,7 @@ LOG = os.path.join(HERE, "logs", "propagation.jsonl")
 
 
 # what the net reads of a cached fusion, and its ground truth (the cache holds more, for diagnosis)
-FIELDS = ("image", "depth", "confidence", "cand_depth", "gt")
+FIELDS = ("image", "depth", "confidence", "cand_depth", "cand_confidence", "gt")
 
 
 def load_fusion(path: str, sources: int = 4) -> dict:
@@ -45,7 +45,8 @@ def load_fusion(path: str, sources: int = 4) -> dict:
     s = {k: z[k] for k in FIELDS}
     pad = sources - s["cand_depth"].shape[0]
     if pad > 0:
-        s["cand_depth"] = np.concatenate([s["cand_depth"], np.zeros((pad, *s["cand_depth"].shape[1:]), np.float32)])
+        for k in ("cand_depth", "cand_confidence"):
+            s[k] = np.concatenate([s[k], np.zeros((pad, *s[k].shape[1:]), s[k].dtype)])
     return s | {"seed": int(z["seed"])}
 
 
@@ -55,7 +56,7 @@ def as_batch(samples: list[dict], device) -> dict:
     depth = t("depth")
     cand = t("cand_depth")
     return dict(image=t("image").permute(0, 3, 1, 2) / 255.0, depth=depth, confidence=t("confidence"),
-                cand_depth=cand, cand_valid=cand > 0, gt=t("gt"))
+                cand_depth=cand, cand_valid=cand > 0, cand_confidence=t("cand_confidence"), gt=t("gt"))
 
 
 def random_crop(s: dict, h: int, w: int, rng) -> dict:
@@ -87,6 +88,11 @@ def main(argv=None):
     ap.add_argument("--state", default=STATE)
     ap.add_argument("--log", default=LOG)
     ap.add_argument("--grow", type=int, default=0, metavar="WIDTH", help="add a propagation net of this width")
+    ap.add_argument("--dilations", default="", metavar="D,D,...",
+                    help="extend the net's propagation steps to these dilations (the old ones kept in order)")
+    ap.add_argument("--candidates", type=int, default=None,
+                    help="let the net first choose among this many of the sources' depths")
+    ap.add_argument("--planar", action="store_true", help="add planar options (each direction's slope) to its steps")
     ap.add_argument("--minutes", type=float, default=0)
     ap.add_argument("--steps", type=int, default=0)
     ap.add_argument("--lr", type=float, default=1e-3)
@@ -108,13 +114,26 @@ def main(argv=None):
             return 2
         net = grow_propagation(net, args.grow)
         print(f"grew a propagation net of width {args.grow} (architecture v{net.cfg.version})")
+    dil = tuple(int(d) for d in args.dilations.split(",")) if args.dilations else net.cfg.propagation_dilations
+    cands = net.cfg.propagation_candidates if args.candidates is None else args.candidates
+    planar = net.cfg.propagation_planar or args.planar
+    if (dil != tuple(net.cfg.propagation_dilations) or cands != net.cfg.propagation_candidates
+            or planar != net.cfg.propagation_planar):
+        net = extend_propagation(net, dil, cands, planar)
+        print(f"extended the propagation net: steps {dil}, {cands} candidates, planar options {planar} "
+              f"(architecture v{net.cfg.version})")
     net.eval()
     net.propagation.train()
     opt = torch.optim.Adam(net.propagation.parameters(), lr=args.lr)
     state = {"propagation_step": 0, "propagation_seconds": 0.0}
     if os.path.isfile(args.state):
         st = torch.load(args.state, map_location=device, weights_only=True)
-        opt.load_state_dict(st["opt_p"])
+        saved = st["opt_p"]
+        shapes = [p.shape for p in net.propagation.parameters()]
+        # a grown head starts its moments afresh; every other parameter keeps them
+        saved = {**saved, "state": {i: v for i, v in saved["state"].items()
+                                    if i < len(shapes) and v["exp_avg"].shape == shapes[i]}}
+        opt.load_state_dict(saved)
         state.update({k: st[k] for k in state if k in st})
         for g in opt.param_groups:
             g["lr"] = args.lr

@@ -54,7 +54,8 @@ class FusionOptions:
     coherence_step: int = 4       # ... sampled every 4 px (8 × 8 samples)
     coherence_tol: float = 0.03   # |log D - log D_centre| that counts as the same surface
     # then the weights' propagation net, where the file has one (architecture v5), corrects the
-    # fused depth map from its image, confidence and neighbourhood (models/propagation.py)
+    # fused depth map from its image, confidence and neighbourhood (models/propagation.py); the
+    # fused confidence stays what beta filters
     propagate: bool = True
     beta: float = 0.1             # confidence filter for points
     max_reproj_error: float = 1.0  # px, multi-view consistency

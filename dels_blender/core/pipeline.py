@@ -182,8 +182,10 @@ def reconstruct(scene: Scene, config: DelsConfig,
                                      coherence=fo.coherence_weight if fo.coherent else 0.0,
                                      radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
             if fo.propagate and net.propagation is not None:
-                fd, fc = (x[0] for x in propagate(net.propagation, image_tensor(ref, device), fd[None], fc[None],
-                                                  torch.stack(cand_d)[None], torch.stack(cand_v)[None]))
+                # the depth only: the net's own confidence is too sure of the depths it spreads into
+                # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
+                fd = propagate(net.propagation, image_tensor(ref, device), fd[None], fc[None],
+                               torch.stack(cand_d)[None], torch.stack(cand_v)[None], torch.stack(cand_c)[None])[0][0]
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()
             confm = fc.float().cpu().numpy()

@@ -112,9 +112,9 @@ def test_pipeline_fuses_each_view_by_its_fusion_options(tmp_path):
 
 
 def test_pipeline_propagates_each_fused_view_where_the_weights_have_the_net():
-    """With a propagation net in the weights the per-view depth and confidence are propagate() of the
-    fused ones (the view's image and candidates its other inputs); FusionOptions(propagate=False)
-    leaves the fused map as it was."""
+    """With a propagation net in the weights the per-view depth is propagate() of the fused one (the
+    view's image, fused confidence and candidates its other inputs) and the confidence stays the fused
+    one; FusionOptions(propagate=False) leaves the fused map as it was."""
     import dataclasses
     from dels_blender.core.config import DelsConfig, SearchOptions
     from dels_blender.core.models import DelsNet, ModelConfig
@@ -136,7 +136,8 @@ def test_pipeline_propagates_each_fused_view_where_the_weights_have_the_net():
     with torch.no_grad():
         D, C = propagate(net.propagation, image, torch.from_numpy(off.depth)[None], torch.from_numpy(off.confidence)[None],
                          cand, cand > 0)
-    assert np.allclose(on.depth, D[0].numpy(), rtol=1e-5) and np.allclose(on.confidence, C[0].numpy(), atol=1e-5)
+    assert np.allclose(on.depth, D[0].numpy(), rtol=1e-5) and np.array_equal(on.confidence, off.confidence)
+    assert not np.allclose(C[0].numpy(), off.confidence, atol=1e-3), "the net's confidence differs: a weak test"
     assert not np.allclose(on.depth, off.depth)
     assert ((on.depth > 0) == (off.depth > 0)).all()
 

@@ -230,8 +230,8 @@ def _fusion_inputs(H=45, W=70, seed=0):
 
 def test_a_grown_propagation_net_starts_as_the_identity_and_round_trips(tmp_path):
     """v5: a fresh propagation net returns the fused depth and confidence it was given, at any size;
-    a file with one is version 5 and comes back with it; a v4 file still loads without one."""
-    from dels_blender.core.models.propagation import propagate
+    a file with one comes back with it and its steps; a v4 file still loads without one."""
+    from dels_blender.core.models.propagation import PropagationNet, propagate
     torch.manual_seed(0)
     net = DelsNet(ModelConfig(refiner_width=8, propagation_width=8)).eval()
     image, depth, conf, cand, cv = _fusion_inputs()
@@ -244,7 +244,8 @@ def test_a_grown_propagation_net_starts_as_the_identity_and_round_trips(tmp_path
     p = str(tmp_path / "w5.safetensors")
     save_weights(net, p)
     back = load_weights(p)
-    assert back.cfg.version == 5 and back.cfg.propagation_width == 8 and back.propagation is not None
+    assert back.cfg.version == ARCH_VERSION and back.cfg.propagation_width == 8 and back.propagation is not None
+    assert back.propagation.dilations == PropagationNet.DILATIONS
     for k, v in net.state_dict().items():
         assert torch.equal(v, back.state_dict()[k]), k
     v4 = DelsNet(ModelConfig(refiner_width=8, version=4))

@@ -9,6 +9,7 @@ from dels_blender.core.errors import DelsError
 from dels_blender.core.models import DelsNet, ModelConfig
 from dels_blender.core.weights_io import load_weights, save_weights, weights_info
 from training import fusion_cache, train_propagation
+from training.train import extend_propagation
 
 
 def test_cached_fusions_train_the_propagation_net_alone_and_resume(tmp_path, capsys):
@@ -48,3 +49,47 @@ def test_cached_fusions_train_the_propagation_net_alone_and_resume(tmp_path, cap
     assert last["step"] == 23 and "within2_after" in last
     resumed = load_weights(w).state_dict()
     assert any(not torch.equal(after[k], resumed[k]) for k in after if k.startswith("propagation."))
+    # longer propagation steps grow into the trained file (v6) and the optimiser state still resumes
+    assert train_propagation.main(["--dilations", "1,2,4,8,16,32,1", "--candidates", "2", "--steps", "2"] + common) == 0
+    longer = load_weights(w)
+    assert longer.cfg.version == 6 and longer.propagation.dilations == (1, 2, 4, 8, 16, 32, 1)
+    assert longer.propagation.candidates == 2 and not longer.propagation.planar
+    assert torch.load(st, weights_only=True)["propagation_step"] == 25
+
+
+def test_an_extended_propagation_net_keeps_what_it_learnt():
+    """Longer steps and a choice among candidates (v6) grow into a trained net: the old steps keep
+    their head rows, the new parts start shut, so the depths barely move, twice over (a net that
+    already chooses gets longer steps); steps out of the old order and a new candidate count are refused."""
+    from dels_blender.core.models.propagation import propagate
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig(refiner_width=8, propagation_width=8)).eval()
+    g = torch.Generator().manual_seed(1)
+    H, W = 40, 56
+    depth = (2 + torch.rand(1, H, W, generator=g)) * (torch.rand(1, H, W, generator=g) > 0.1)
+    cand = (depth * (1 + 0.3 * torch.rand(1, 3, H, W, generator=g))) * (torch.rand(1, 3, H, W, generator=g) > 0.2)
+    args = (torch.rand(1, 3, H, W, generator=g), depth, torch.rand(1, H, W, generator=g), cand, cand > 0,
+            torch.rand(1, 3, H, W, generator=g))
+    ok = depth > 0
+    for dil, c, planar in (((1, 2, 4, 8, 16, 32, 64, 1), 2, False), ((1, 2, 4, 8, 16, 32, 64, 32, 1), 2, True),
+                           ((1, 2, 4, 8, 16, 32, 64, 32, 16, 1), 2, True)):
+        with torch.no_grad():  # a "trained" net: every step and input in use somewhere
+            for p in net.propagation.parameters():
+                p.add_(0.05 * torch.randn(p.shape, generator=g))
+            net.propagation.head.bias.copy_(torch.randn(net.propagation.head.bias.shape, generator=g))  # gates open
+            d0, c0 = propagate(net.propagation, *args)
+        grown = extend_propagation(net, dil, c, planar).eval()
+        assert grown.cfg.version == 6 and grown.propagation.dilations == dil and grown.propagation.candidates == c
+        assert grown.propagation.planar == planar
+        with torch.no_grad():
+            d1, c1 = propagate(grown.propagation, *args)
+        assert ((d1[ok] - d0[ok]).abs() / d0[ok]).max() < 5e-3 and torch.allclose(c0, c1, atol=1e-6)
+        assert ((d0[ok] - depth[ok]).abs() / depth[ok]).max() > 0.02, "the old steps did nothing: a weak test"
+        net = grown
+    for bad in (dict(dilations=(2, 1, 4, 8, 16, 1)), dict(candidates=3), dict(planar=False)):
+        try:
+            extend_propagation(net, **bad)
+        except ValueError as e:
+            assert "not in that order" in str(e) or "cannot change" in str(e) or "cannot remove" in str(e)
+        else:
+            raise AssertionError(f"{bad} was accepted")

@@ -13,9 +13,10 @@ from .propagation import PropagationNet
 from .refiner import SubpixelRefiner
 
 # 2: correlation-profile skip to the partition logits; 3: level-0 detail branch in the FPN;
-# 4: the sub-pixel refiner after the search; 5: the propagation net on the fused depth map
-ARCH_VERSION = 5
-READABLE_VERSIONS = (2, 3, 4, 5)  # an older file is a version-5 network without the parts it predates
+# 4: the sub-pixel refiner after the search; 5: the propagation net on the fused depth map;
+# 6: the propagation net's steps (their dilations), its choice among the candidates and its planar options
+ARCH_VERSION = 6
+READABLE_VERSIONS = (2, 3, 4, 5, 6)  # an older file is a version-6 network without the parts it predates
 
 
 @dataclass
@@ -30,6 +31,9 @@ class ModelConfig:
     fpn_detail_width: int = 0    # level-0 detail branch width; 0 = none (the shipped model, same as v2)
     refiner_width: int = 0       # sub-pixel refiner width; 0 = none (files before version 4)
     propagation_width: int = 0   # propagation net width; 0 = none (files before version 5)
+    propagation_dilations: tuple[int, ...] = PropagationNet.DILATIONS  # its steps (the v5 ones before v6)
+    propagation_candidates: int = 0  # how many sources' depths it chooses among first; 0 = none (before v6)
+    propagation_planar: bool = False  # whether its steps may also extend each direction's slope (v6)
     version: int = ARCH_VERSION
 
     def to_dict(self) -> dict:
@@ -37,6 +41,7 @@ class ModelConfig:
         d["feature_widths"] = list(self.feature_widths)
         d["ernet_widths"] = [list(w) for w in self.ernet_widths]
         d["ernet_groups"] = list(self.ernet_groups)
+        d["propagation_dilations"] = list(self.propagation_dilations)
         return d
 
     @staticmethod
@@ -46,7 +51,11 @@ class ModelConfig:
                            ernet_groups=tuple(d["ernet_groups"]), cnet_width=int(d["cnet_width"]),
                            fpn_detail_width=int(d.get("fpn_detail_width", 0)),
                            refiner_width=int(d.get("refiner_width", 0)),
-                           propagation_width=int(d.get("propagation_width", 0)), version=int(d["version"]))
+                           propagation_width=int(d.get("propagation_width", 0)),
+                           propagation_dilations=tuple(int(x) for x in d.get("propagation_dilations", PropagationNet.DILATIONS)),
+                           propagation_candidates=int(d.get("propagation_candidates", 0)),
+                           propagation_planar=bool(d.get("propagation_planar", False)),
+                           version=int(d["version"]))
 
 
 class DelsNet(nn.Module):
@@ -63,7 +72,8 @@ class DelsNet(nn.Module):
         self.cnet = CNet(c.cnet_width)
         self.refiner = (SubpixelRefiner(c.feature_widths[0], c.refiner_width)
                         if c.refiner_width else None)
-        self.propagation = PropagationNet(c.propagation_width) if c.propagation_width else None
+        self.propagation = (PropagationNet(c.propagation_width, c.propagation_dilations, c.propagation_candidates, c.propagation_planar)
+                            if c.propagation_width else None)
 
 
 __all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "SubpixelRefiner", "PropagationNet", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]

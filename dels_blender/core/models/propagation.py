@@ -29,11 +29,28 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1), nn.LeakyReLU(0.1, inplace=True))
 
 
+def sorted_candidates(cand_depth: torch.Tensor, cand_ok: torch.Tensor, cand_confidence: torch.Tensor, count: int):
+    """The first `count` candidates per pixel in order of depth, the missing ones last (so that the
+    net's inputs do not depend on the order of the sources, nor on their number) -> (depth, ok,
+    confidence), [B, count, H, W] each, padded with empty ones where fewer."""
+    B, N, H, W = cand_depth.shape
+    if N < count:
+        pad = cand_depth.new_zeros(B, count - N, H, W)
+        cand_depth, cand_ok = torch.cat([cand_depth, pad], 1), torch.cat([cand_ok, pad.bool()], 1)
+        cand_confidence = torch.cat([cand_confidence, pad.to(cand_confidence.dtype)], 1)
+    key = torch.where(cand_ok, cand_depth, torch.full_like(cand_depth, float("inf")))
+    order = key.argsort(1)[:, :count]
+    return cand_depth.gather(1, order), cand_ok.gather(1, order), cand_confidence.gather(1, order)
+
+
 def propagation_inputs(image: torch.Tensor, depth: torch.Tensor, confidence: torch.Tensor,
-                       cand_depth: torch.Tensor, cand_valid: torch.Tensor):
+                       cand_depth: torch.Tensor, cand_valid: torch.Tensor,
+                       cand_confidence: torch.Tensor | None = None, candidates: int = 0):
     """image [B, 3, H, W] in 0..1, fused depth and confidence [B, H, W] (depth 0 = none), the
-    candidates' depth and valid masks [B, N, H, W] -> (inputs [B, 8, H, W], the log depth less
-    its median [B, H, W] (0 where none), that median [B], valid [B, H, W])."""
+    candidates' depth, valid masks (and confidences) [B, N, H, W] -> (inputs [B, 8 + 3 candidates,
+    H, W], the log depth less its median [B, H, W] (0 where none), that median [B], valid [B, H, W],
+    the first `candidates` candidates' log depths less the median and their ok masks [B, candidates,
+    H, W] (None without candidates))."""
     valid = depth > 0
     ld = torch.log(depth.clamp_min(1e-12)).float()
     med = torch.stack([l[v].median() if v.any() else l.new_zeros(()) for l, v in zip(ld, valid)])
@@ -50,7 +67,14 @@ def propagation_inputs(image: torch.Tensor, depth: torch.Tensor, confidence: tor
     # the net sees the depth clamped to 400x either side of the median; the propagation moves the true one
     x = torch.cat([(image - im_mean) / im_std, rel.clamp(-6, 6).unsqueeze(1), valid.unsqueeze(1).float(),
                    confidence.float().unsqueeze(1), agree.unsqueeze(1).float(), spread.unsqueeze(1)], 1)
-    return x, rel, med, valid
+    if not candidates:
+        return x, rel, med, valid, None, None
+    if cand_confidence is None:
+        raise ValueError("this propagation net chooses among the candidates: pass their confidences")
+    cd, ok, cc = sorted_candidates(cand_depth, cv, cand_confidence, candidates)
+    crel = torch.where(ok, torch.log(cd.clamp_min(1e-12)).float() - med.view(-1, 1, 1, 1), torch.zeros_like(cd).float())
+    x = torch.cat([x, crel.clamp(-6, 6), ok.float(), torch.where(ok, cc.float(), torch.zeros_like(crel))], 1)
+    return x, rel, med, valid, crel, ok
 
 
 def _neighbours(x: torch.Tensor, d: int, fill: float) -> torch.Tensor:
@@ -69,28 +93,42 @@ class PropagationNet(nn.Module):
     that dilation (softmax weights over the valid ones), g and weights predicted per pixel by the
     U-Net. A depth that moves takes its neighbours' values, which are exact where they are right;
     a regressed correction would add its own noise to every pixel, while the 2 % the metric asks is
-    the size of that noise. The gates start near 0 (the identity); together the steps reach 31 px.
+    the size of that noise. The gates start near 0 (the identity); together the steps of DILATIONS
+    reach 31 px, longer sequences (stored in the file since v6) reach across wide flat surfaces.
     """
 
-    DILATIONS = (1, 2, 4, 8, 16, 1)
+    DILATIONS = (1, 2, 4, 8, 16, 1)  # the steps of every file before architecture v6
     GATE_INIT = -7.0   # sigmoid(-7) = 0.0009: a grown net changes depths by under 0.6 % of a jump
 
-    def __init__(self, width: int = 16):
+    PLANAR_INIT = -6.0  # an extrapolated option's logit in a grown net: e^-6 of the weight of a neighbour at 0
+
+    def __init__(self, width: int = 16, dilations: tuple[int, ...] = DILATIONS, candidates: int = 0,
+                 planar: bool = False):
         super().__init__()
+        self.dilations = tuple(int(d) for d in dilations)
+        self.candidates = int(candidates)
+        self.planar = bool(planar)
         w = [width, int(width * 1.5), width * 2, width * 3, width * 4, width * 4]
-        self.stem = nn.Sequential(_conv(IN_CHANNELS, w[0]), _conv(w[0], w[0]))
+        self.stem = nn.Sequential(_conv(IN_CHANNELS + 3 * self.candidates, w[0]), _conv(w[0], w[0]))
         self.down = nn.ModuleList([nn.Sequential(_conv(w[i], w[i + 1], 2), _conv(w[i + 1], w[i + 1]))
                                    for i in range(5)])
         self.up = nn.ModuleList([_conv(w[i + 1] + w[i], w[i]) for i in reversed(range(5))])
-        n = len(self.DILATIONS)
-        # per step 9 neighbour logits and a gate, then the confidence
-        self.head = nn.Conv2d(w[0], 10 * n + 1, 3, padding=1)
+        n = len(self.dilations)
+        # per step 9 neighbour logits and a gate, then the confidence, then (v6) the candidates'
+        # logits and the gate of the choice among them, then per step 8 logits of the planar options
+        c = self.candidates
+        self.head = nn.Conv2d(w[0], 10 * n + 1 + (c + 1 if c else 0) + (8 * n if self.planar else 0), 3, padding=1)
         nn.init.zeros_(self.head.weight)
         with torch.no_grad():
             self.head.bias.zero_()
             self.head.bias[9 * n:10 * n] = self.GATE_INIT
+            if c:
+                self.head.bias[10 * n + 1 + c] = self.GATE_INIT
+            if self.planar:
+                self.head.bias[10 * n + 1 + (c + 1 if c else 0):] = self.PLANAR_INIT
 
-    def forward(self, x: torch.Tensor, rel: torch.Tensor, confidence: torch.Tensor):
+    def forward(self, x: torch.Tensor, rel: torch.Tensor, confidence: torch.Tensor,
+                cand_rel: torch.Tensor | None = None, cand_ok: torch.Tensor | None = None):
         H, W = x.shape[-2:]
         ph, pw = -H % 32, -W % 32
         skips = [self.stem(F.pad(x, (0, pw, 0, ph), mode="replicate"))]
@@ -101,33 +139,54 @@ class PropagationNet(nn.Module):
             s = skips.pop()
             y = u(torch.cat([F.interpolate(y, size=s.shape[-2:], mode="bilinear", align_corners=False), s], 1))
         out = self.head(y)[:, :, :H, :W]
-        n = len(self.DILATIONS)
+        n, c = len(self.dilations), self.candidates
+        # one split, not a slice per step: each slice's backward would write a zero gradient of the
+        # whole head output, and that cost grows with the square of the number of steps
+        logits, gates, conf_logit, choice, planar = out.split([9 * n, n, 1, c + 1 if c else 0, 8 * n if self.planar else 0], 1)
+        logits, gates = logits.unflatten(1, (n, 9)).unbind(1), gates.unbind(1)
+        planar = planar.unflatten(1, (n, 8)).unbind(1) if self.planar else None
         ld, valid = rel.unsqueeze(1).float(), x[:, 4:5]
-        for i, d in enumerate(self.DILATIONS):
+        if c:  # first a choice among the sources' own depths, where the fusion picked a wrong one
+            cl, cg = choice.split([c, 1], 1)
+            w = torch.softmax(cl.masked_fill(~cand_ok, -1e4), 1)
+            pick = (w * cand_rel).sum(1, keepdim=True)
+            g = torch.sigmoid(cg) * cand_ok.any(1, keepdim=True)
+            ld = torch.where(valid > 0.5, ld + g * (pick - ld), ld)
+        for i, d in enumerate(self.dilations):
             nv = _neighbours(valid, d, 0.0)
-            w = torch.softmax(out[:, 9 * i:9 * i + 9].masked_fill(nv < 0.5, -1e4), 1)
-            mean = (w * _neighbours(ld, d, 0.0)).sum(1, keepdim=True)
-            g = torch.sigmoid(out[:, 9 * n + i:9 * n + i + 1])
+            lg, nb = logits[i].masked_fill(nv < 0.5, -1e4), _neighbours(ld, d, 0.0)
+            if planar is not None:  # each direction's line through the next two neighbours, extended to the pixel:
+                # a slanted or curved surface filled from one side keeps its slope instead of levelling off
+                far, fv = _neighbours(ld, 2 * d, 0.0), _neighbours(valid, 2 * d, 0.0) * nv
+                ring = [k for k in range(9) if k != 4]
+                lg = torch.cat([lg, planar[i].masked_fill(fv[:, ring] < 0.5, -1e4)], 1)
+                nb = torch.cat([nb, 2 * nb[:, ring] - far[:, ring]], 1)
+            w = torch.softmax(lg, 1)
+            mean = (w * nb).sum(1, keepdim=True)
+            g = torch.sigmoid(gates[i]).unsqueeze(1)
             ld = torch.where(valid > 0.5, ld + g * (mean - ld), ld)
         prior = torch.logit(confidence.float().clamp(1e-4, 1 - 1e-4))
-        return ld[:, 0], prior + out[:, 10 * n]
+        return ld[:, 0], prior + conf_logit[:, 0]
 
 
-def propagate(net: PropagationNet, image, depth, confidence, cand_depth, cand_valid):
-    """The corrected fused depth and its confidence, [B, H, W] each (0 where the input had none)."""
-    x, rel, med, valid = propagation_inputs(image, depth, confidence, cand_depth, cand_valid)
-    rel, logit = net(x, rel, confidence)
+def propagate(net: PropagationNet, image, depth, confidence, cand_depth, cand_valid, cand_confidence=None):
+    """The corrected fused depth and its confidence, [B, H, W] each (0 where the input had none);
+    cand_confidence [B, N, H, W] is needed by a net that chooses among the candidates."""
+    x, rel, med, valid, crel, cok = propagation_inputs(image, depth, confidence, cand_depth, cand_valid,
+                                                       cand_confidence, net.candidates)
+    rel, logit = net(x, rel, confidence, crel, cok)
     new = torch.exp(rel + med.view(-1, 1, 1)).to(depth.dtype)
     return (torch.where(valid, new, torch.zeros_like(depth)),
             torch.where(valid, torch.sigmoid(logit).to(confidence.dtype), torch.zeros_like(confidence)))
 
 
 def propagation_loss(net: PropagationNet, image, depth, confidence, cand_depth, cand_valid, gt,
-                     conf_weight: float = 0.2):
+                     cand_confidence=None, conf_weight: float = 0.2):
     """Smooth L1 of the corrected log depth against the truth over the pixels with both, plus conf_weight ·
     the BCE of the confidence against "within CONFIDENT_WITHIN". -> (loss, stats dict)."""
-    x, rel, med, valid = propagation_inputs(image, depth, confidence, cand_depth, cand_valid)
-    rel, logit = net(x, rel, confidence)
+    x, rel, med, valid, crel, cok = propagation_inputs(image, depth, confidence, cand_depth, cand_valid,
+                                                       cand_confidence, net.candidates)
+    rel, logit = net(x, rel, confidence, crel, cok)
     m = valid & (gt > 0)
     pred = rel + med.view(-1, 1, 1)
     diff = pred - torch.log(gt.clamp_min(1e-12))
