@@ -94,7 +94,10 @@ class PropagationNet(nn.Module):
     U-Net. A depth that moves takes its neighbours' values, which are exact where they are right;
     a regressed correction would add its own noise to every pixel, while the 2 % the metric asks is
     the size of that noise. The gates start near 0 (the identity); together the steps of DILATIONS
-    reach 31 px, longer sequences (stored in the file since v6) reach across wide flat surfaces.
+    reach 31 px. Since v6 the file may also give longer step sequences, a first choice among the
+    sources' own depths (`candidates`), and `planar` options: each direction's line through its next
+    two neighbours extended to the pixel, so a slanted surface filled from one side keeps its slope
+    instead of levelling off at the value of its edge.
     """
 
     DILATIONS = (1, 2, 4, 8, 16, 1)  # the steps of every file before architecture v6
