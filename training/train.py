@@ -319,14 +319,14 @@ def extend_propagation(net: DelsNet, dilations: tuple[int, ...] | None = None, c
     missing, unexpected = grown.load_state_dict(sd, strict=False)
     if unexpected or sorted(missing) != sorted(reshaped):
         raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
-    n, m = len(old), len(dilations)
-    rows = [(9 * i + r, 9 * k + r) for i, k in enumerate(where) for r in range(9)]
-    rows += [(9 * n + i, 9 * m + k) for i, k in enumerate(where)] + [(10 * n, 10 * m)]
-    if c0:  # the choice's rows (c0 candidate logits and its gate) follow the confidence
-        rows += [(10 * n + 1 + r, 10 * m + 1 + r) for r in range(c0 + 1)]
-    if p0:  # then each step's 8 planar logits
-        a, b = 10 * n + 1 + (c0 + 1 if c0 else 0), 10 * m + 1 + (c1 + 1 if c1 else 0)
-        rows += [(a + 8 * i + r, b + 8 * k + r) for i, k in enumerate(where) for r in range(8)]
+    lo, ln = net.propagation.layout, grown.propagation.layout
+    rows = []  # (old row, new row): per-step groups follow their step, the others keep their order
+    for group, per_step in (("logits", 9), ("gates", 1), ("confidence", None), ("choice", None), ("planar", 8)):
+        (a, size), (b, _) = lo[group], ln[group]
+        if per_step is None:
+            rows += [(a + r, b + r) for r in range(size)]
+        elif size:
+            rows += [(a + per_step * i + r, b + per_step * k + r) for i, k in enumerate(where) for r in range(per_step)]
     new = grown.state_dict()
     with torch.no_grad():  # the fresh head is zero with the gates' (planar logits') bias at GATE_INIT (PLANAR_INIT); the old rows move over
         for key in reshaped[:2]:

@@ -84,6 +84,19 @@ def _neighbours(x: torch.Tensor, d: int, fill: float) -> torch.Tensor:
     return torch.cat([P[..., dy:dy + H, dx:dx + W] for dy in (0, d, 2 * d) for dx in (0, d, 2 * d)], 1)
 
 
+def head_layout(steps: int, candidates: int, planar: bool) -> dict[str, tuple[int, int]]:
+    """Where each group of the head's output rows starts and how many rows it has, in order: per
+    step 9 neighbour logits, per step a gate, the confidence, then (v6) the candidates' logits and
+    the gate of the choice among them, and per step 8 logits of the planar options."""
+    sizes = [("logits", 9 * steps), ("gates", steps), ("confidence", 1),
+             ("choice", candidates + 1 if candidates else 0), ("planar", 8 * steps if planar else 0)]
+    out, start = {}, 0
+    for name, size in sizes:
+        out[name] = (start, size)
+        start += size
+    return out
+
+
 class PropagationNet(nn.Module):
     """forward(inputs [B, 8, H, W], relative log depth [B, H, W], confidence [B, H, W]) -> (the corrected relative log depth
     [B, H, W], confidence logit [B, H, W]); any H, W (padded inside to a multiple of 32).
@@ -116,19 +129,16 @@ class PropagationNet(nn.Module):
         self.down = nn.ModuleList([nn.Sequential(_conv(w[i], w[i + 1], 2), _conv(w[i + 1], w[i + 1]))
                                    for i in range(5)])
         self.up = nn.ModuleList([_conv(w[i + 1] + w[i], w[i]) for i in reversed(range(5))])
-        n = len(self.dilations)
-        # per step 9 neighbour logits and a gate, then the confidence, then (v6) the candidates'
-        # logits and the gate of the choice among them, then per step 8 logits of the planar options
-        c = self.candidates
-        self.head = nn.Conv2d(w[0], 10 * n + 1 + (c + 1 if c else 0) + (8 * n if self.planar else 0), 3, padding=1)
+        self.layout = head_layout(len(self.dilations), self.candidates, self.planar)
+        self.head = nn.Conv2d(w[0], sum(size for _, size in self.layout.values()), 3, padding=1)
         nn.init.zeros_(self.head.weight)
         with torch.no_grad():
             self.head.bias.zero_()
-            self.head.bias[9 * n:10 * n] = self.GATE_INIT
-            if c:
-                self.head.bias[10 * n + 1 + c] = self.GATE_INIT
-            if self.planar:
-                self.head.bias[10 * n + 1 + (c + 1 if c else 0):] = self.PLANAR_INIT
+            (g0, gn), (c0, cn), (p0, pn) = self.layout["gates"], self.layout["choice"], self.layout["planar"]
+            self.head.bias[g0:g0 + gn] = self.GATE_INIT
+            if cn:
+                self.head.bias[c0 + cn - 1] = self.GATE_INIT  # the choice's gate, after its logits
+            self.head.bias[p0:p0 + pn] = self.PLANAR_INIT
 
     def forward(self, x: torch.Tensor, rel: torch.Tensor, confidence: torch.Tensor,
                 cand_rel: torch.Tensor | None = None, cand_ok: torch.Tensor | None = None):
@@ -145,7 +155,7 @@ class PropagationNet(nn.Module):
         n, c = len(self.dilations), self.candidates
         # one split, not a slice per step: each slice's backward would write a zero gradient of the
         # whole head output, and that cost grows with the square of the number of steps
-        logits, gates, conf_logit, choice, planar = out.split([9 * n, n, 1, c + 1 if c else 0, 8 * n if self.planar else 0], 1)
+        logits, gates, conf_logit, choice, planar = out.split([size for _, size in self.layout.values()], 1)
         logits, gates = logits.unflatten(1, (n, 9)).unbind(1), gates.unbind(1)
         planar = planar.unflatten(1, (n, 8)).unbind(1) if self.planar else None
         ld, valid = rel.unsqueeze(1).float(), x[:, 4:5]
