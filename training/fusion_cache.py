@@ -29,7 +29,8 @@ def fusion_path(out_dir: str, i: int) -> str:
     return os.path.join(out_dir, f"fusion_{TRAIN_SEEDS[FUSION_SEED0 + i]:08d}.npz")
 
 
-def cache_scene(i: int, net, out_dir: str, width: int = 640, height: int = 480, sources: int = 4) -> str:
+def cache_scene(i: int, net, out_dir: str, width: int = 640, height: int = 480, sources: int = 4,
+                device: str = "cpu") -> str:
     """Render training scene i, run the pipeline on it and write its fusion; -> the file's path."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     from dels_blender.core.pipeline import reconstruct
@@ -38,7 +39,7 @@ def cache_scene(i: int, net, out_dir: str, width: int = 640, height: int = 480, 
     seed = TRAIN_SEEDS[FUSION_SEED0 + i]
     sc = make_scene(seed, num_views=sources + 1, width=width, height=height)
     scene = synth_as_scene(sc, width, height)
-    cfg = DelsConfig(num_sources=sources, max_size=0, device="cpu", refs=[scene.names()[0]], search=SearchOptions(),
+    cfg = DelsConfig(num_sources=sources, max_size=0, device=device, refs=[scene.names()[0]], search=SearchOptions(),
                      fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False), refine_cameras="off")
     vr = reconstruct(scene, cfg, keep_candidates=True, model=net).views[0]
     r = sc.views[0]
@@ -66,16 +67,17 @@ def main(argv=None):
     ap.add_argument("--stride", type=int, default=1, help="take every stride-th scene (parallel workers)")
     ap.add_argument("--weights")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", help="where the search runs (cpu, cuda); the scenes render on the CPU")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
-    net = load_weights(args.weights, "cpu").eval()
+    net = load_weights(args.weights, args.device).eval()
     for i in range(args.first, args.first + args.count * args.stride, args.stride):
         if os.path.isfile(fusion_path(args.out, i)):
             continue
         t = time.time()
         try:
-            p = cache_scene(i, net, args.out)
+            p = cache_scene(i, net, args.out, device=args.device)
         except DelsError as e:  # e.g. parallel axes and no sparse points: the pipeline refuses it too
             print(f"scene {i} skipped: {e}", flush=True)
             continue

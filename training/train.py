@@ -303,40 +303,64 @@ def extend_propagation(net: DelsNet, dilations: tuple[int, ...] | None = None, c
         raise ValueError(f"cannot change the propagation net's candidates from {c0} to {c1}")
     if p0 and not p1:
         raise ValueError("cannot remove the propagation net's planar options")
-    where, j = [], 0
-    for d in old:  # the new position of each old step: the first match after the previous one
-        while j < len(dilations) and dilations[j] != d:
-            j += 1
-        if j == len(dilations):
-            raise ValueError(f"cannot grow the propagation steps {old} into {dilations}: not in that order")
-        where.append(j)
-        j += 1
+    _step_positions(old, dilations)  # refuse a sequence that does not hold the old one before building anything
     grown = DelsNet(replace(net.cfg, version=max(net.cfg.version, 6), propagation_dilations=dilations,
                             propagation_candidates=c1, propagation_planar=p1)).to(next(net.parameters()).device)
     sd = net.state_dict()
-    reshaped = ("propagation.head.weight", "propagation.head.bias", "propagation.stem.0.0.weight")
-    old_t = {k: sd.pop(k) for k in reshaped}
+    old_t = {k: sd.pop("propagation." + k) for k in GROWN_PARAMETERS}
     missing, unexpected = grown.load_state_dict(sd, strict=False)
-    if unexpected or sorted(missing) != sorted(reshaped):
+    if unexpected or sorted(missing) != sorted("propagation." + k for k in GROWN_PARAMETERS):
         raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
-    lo, ln = net.propagation.layout, grown.propagation.layout
+    new = grown.state_dict()
+    with torch.no_grad():  # the fresh head is zero with the gates' (planar logits') bias at GATE_INIT (PLANAR_INIT); the old rows move over
+        fresh = {k: new["propagation." + k] for k in GROWN_PARAMETERS}
+        for key, t in carry_grown(net.propagation, grown.propagation, old_t, fresh).items():
+            new["propagation." + key].copy_(t)
+    return grown
+
+
+# the propagation net's parameters whose shape changes when it is extended (the rest are kept as they are)
+GROWN_PARAMETERS = ("head.weight", "head.bias", "stem.0.0.weight")
+
+
+def _step_positions(old: tuple[int, ...], new: tuple[int, ...]) -> list[int]:
+    """The position in `new` of each of the `old` steps: the first match after the previous one."""
+    where, j = [], 0
+    for d in old:
+        while j < len(new) and new[j] != d:
+            j += 1
+        if j == len(new):
+            raise ValueError(f"cannot grow the propagation steps {old} into {new}: not in that order")
+        where.append(j)
+        j += 1
+    return where
+
+
+def carry_grown(old, grown, tensors: dict, fresh: dict | None = None) -> dict:
+    """The GROWN_PARAMETERS-shaped `tensors` of propagation net `old` (its parameters, or Adam's moments
+    of them) placed where `grown` (extended from it) keeps them: the old steps' head rows at their
+    steps' new positions, the other groups in order, the stem's old input channels first. The rest of
+    each comes from `fresh` (the grown net's own values; zeros where not given)."""
+    where = _step_positions(old.dilations, grown.dilations)
     rows = []  # (old row, new row): per-step groups follow their step, the others keep their order
     for group, per_step in (("logits", 9), ("gates", 1), ("confidence", None), ("choice", None), ("planar", 8)):
-        (a, size), (b, _) = lo[group], ln[group]
+        (a, size), (b, _) = old.layout[group], grown.layout[group]
         if per_step is None:
             rows += [(a + r, b + r) for r in range(size)]
         elif size:
             rows += [(a + per_step * i + r, b + per_step * k + r) for i, k in enumerate(where) for r in range(per_step)]
-    new = grown.state_dict()
-    with torch.no_grad():  # the fresh head is zero with the gates' (planar logits') bias at GATE_INIT (PLANAR_INIT); the old rows move over
-        for key in reshaped[:2]:
-            for src_row, dst_row in rows:
-                new[key][dst_row] = old_t[key][src_row]
-        # the stem's old input channels keep their weights; new candidates' channels start at 0
-        stem_old, stem_new = old_t[reshaped[2]], new[reshaped[2]]
-        stem_new.zero_()
-        stem_new[:, :stem_old.shape[1]] = stem_old
-    return grown
+    src, dst = (torch.tensor(r) for r in zip(*rows))
+    shapes = dict(grown.named_parameters())
+    out = {}
+    for key, t in tensors.items():
+        o = fresh[key].clone() if fresh else torch.zeros_like(shapes[key])
+        if key == "stem.0.0.weight":  # new candidates' input channels start at 0
+            o.zero_()
+            o[:, :t.shape[1]] = t
+        else:
+            o[dst] = t[src]
+        out[key] = o
+    return out
 
 
 def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) -> dict:

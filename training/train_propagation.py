@@ -27,7 +27,7 @@ import torch
 from dels_blender.core.models.propagation import propagation_loss
 from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights, weights_info
 
-from .train import _StopRequest, extend_propagation, grow_propagation
+from .train import GROWN_PARAMETERS, _StopRequest, carry_grown, extend_propagation, grow_propagation
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "checkpoint", "propagation_state.pt")
@@ -48,6 +48,31 @@ def load_fusion(path: str, sources: int = 4) -> dict:
         for k in ("cand_depth", "cand_confidence"):
             s[k] = np.concatenate([s[k], np.zeros((pad, *s[k].shape[1:]), s[k].dtype)])
     return s | {"seed": int(z["seed"])}
+
+
+def carried_adam_state(saved: dict, old, prop) -> dict:
+    """Adam's state_dict `saved` for propagation net `old` made fit for `prop`, the same net or
+    extended from it: the moments of the extended parameters' old rows (channels) move where
+    carry_grown puts those; their new rows start with no momentum and with the median second moment
+    of their tensor, so that the first steps of a new part are of the size of its trained
+    neighbours' (zero would make them up to ten times the learning rate, since the step count, and
+    so Adam's bias correction, is shared by the whole tensor). Moments of any other shape are dropped."""
+    names = [n for n, _ in prop.named_parameters()]
+    shapes = {n: p.shape for n, p in prop.named_parameters()}
+    old_shapes = {n: p.shape for n, p in old.named_parameters()}
+    state = {}
+    for i, st in saved["state"].items():
+        if i >= len(names):
+            continue
+        n = names[i]
+        if st["exp_avg"].shape == shapes[n]:
+            state[i] = st
+        elif n in GROWN_PARAMETERS and st["exp_avg"].shape == old_shapes[n] and old is not prop:
+            sq = st["exp_avg_sq"]
+            avg = carry_grown(old, prop, {n: st["exp_avg"]})[n]
+            fresh = {n: torch.full(shapes[n], float(sq.median()), dtype=sq.dtype, device=sq.device)}
+            state[i] = {**st, "exp_avg": avg, "exp_avg_sq": carry_grown(old, prop, {n: sq}, fresh)[n]}
+    return {**saved, "state": state}
 
 
 def as_batch(samples: list[dict], device) -> dict:
@@ -115,10 +140,12 @@ def main(argv=None):
         net = grow_propagation(net, args.grow)
         print(f"grew a propagation net of width {args.grow} (architecture v{net.cfg.version})")
     dil = tuple(int(d) for d in args.dilations.split(",")) if args.dilations else net.cfg.propagation_dilations
+    old_propagation = net.propagation
     cands = net.cfg.propagation_candidates if args.candidates is None else args.candidates
     planar = net.cfg.propagation_planar or args.planar
     if (dil != tuple(net.cfg.propagation_dilations) or cands != net.cfg.propagation_candidates
             or planar != net.cfg.propagation_planar):
+        old_propagation = net.propagation
         net = extend_propagation(net, dil, cands, planar)
         print(f"extended the propagation net: steps {dil}, {cands} candidates, planar options {planar} "
               f"(architecture v{net.cfg.version})")
@@ -128,12 +155,7 @@ def main(argv=None):
     state = {"propagation_step": 0, "propagation_seconds": 0.0}
     if os.path.isfile(args.state):
         st = torch.load(args.state, map_location=device, weights_only=True)
-        saved = st["opt_p"]
-        shapes = [p.shape for p in net.propagation.parameters()]
-        # a grown head starts its moments afresh; every other parameter keeps them
-        saved = {**saved, "state": {i: v for i, v in saved["state"].items()
-                                    if i < len(shapes) and v["exp_avg"].shape == shapes[i]}}
-        opt.load_state_dict(saved)
+        opt.load_state_dict(carried_adam_state(st["opt_p"], old_propagation, net.propagation))
         state.update({k: st[k] for k in state if k in st})
         for g in opt.param_groups:
             g["lr"] = args.lr

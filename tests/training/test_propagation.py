@@ -93,3 +93,46 @@ def test_an_extended_propagation_net_keeps_what_it_learnt():
             assert "not in that order" in str(e) or "cannot change" in str(e) or "cannot remove" in str(e)
         else:
             raise AssertionError(f"{bad} was accepted")
+
+
+def test_an_extended_net_keeps_its_adam_moments_where_its_rows_go():
+    """Resuming into an extended net keeps what Adam has learnt of the old rows (a reset there jolted
+    the trained steps in session 21); the new rows start without momentum and with their tensor's
+    median second moment, and parameters that did not change shape keep theirs untouched."""
+    from training.train_propagation import carried_adam_state
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig(refiner_width=8, propagation_width=8)).eval()
+    old = net.propagation
+    opt = torch.optim.Adam(old.parameters(), lr=1e-3)
+    for _ in range(2):
+        opt.zero_grad()
+        sum((p * torch.randn_like(p)).sum() for p in old.parameters()).backward()
+        opt.step()
+    saved = opt.state_dict()
+    grown = extend_propagation(net, (1, 2, 4, 8, 16, 32, 1), 2, True).propagation
+    carried = carried_adam_state(saved, old, grown)
+    names = [n for n, _ in grown.named_parameters()]
+    shapes = dict(grown.named_parameters())
+    fresh = torch.optim.Adam(grown.parameters(), lr=1e-3)
+    fresh.load_state_dict(carried)  # fits the grown net
+    for i, n in enumerate(names):
+        st, was = carried["state"][i], saved["state"][i]
+        assert st["exp_avg"].shape == shapes[n].shape
+        if n not in ("head.weight", "head.bias", "stem.0.0.weight"):
+            assert st["exp_avg"] is was["exp_avg"]
+    h = names.index("head.bias")
+    avg, sq, was = carried["state"][h]["exp_avg"], carried["state"][h]["exp_avg_sq"], saved["state"][h]
+    lo, ln = old.layout, grown.layout
+    for group, new_step in (("logits", 6), ("gates", 6)):  # the last old step (dilation 1) is now the 7th
+        (a, size), (b, _) = lo[group], ln[group]
+        per = size // 6
+        assert torch.equal(avg[b + per * new_step:b + per * (new_step + 1)], was["exp_avg"][a + per * 5:a + per * 6])
+        assert torch.equal(avg[b + per * 5:b + per * 6], torch.zeros(per))  # the new step 32
+        assert torch.allclose(sq[b + per * 5:b + per * 6], was["exp_avg_sq"].median().expand(per))
+    c0 = lo["confidence"][0]
+    assert avg[ln["confidence"][0]] == was["exp_avg"][c0]
+    p0, pn = ln["planar"]
+    assert torch.equal(avg[p0:p0 + pn], torch.zeros(pn))
+    s = names.index("stem.0.0.weight")
+    stem, stem_was = carried["state"][s]["exp_avg"], saved["state"][s]["exp_avg"]
+    assert torch.equal(stem[:, :stem_was.shape[1]], stem_was) and not stem[:, stem_was.shape[1]:].any()
