@@ -1,8 +1,9 @@
 """Cache the pipeline's per-view fusions of synthetic training scenes: the data of the propagation net.
 
     python -m training.fusion_cache --out /work/runs/fusions --first 0 --count 100
+    python -m training.fusion_cache --out /work/runs/valfusions --split validation --count 8   # to score on
 
-Each scene (training seeds only: TRAIN_SEEDS[FUSION_SEED0 + i], never the validation split) is
+Each training scene (TRAIN_SEEDS[FUSION_SEED0 + i], never the validation split) is
 rendered at 640x480 with 5 views and run through `reconstruct` exactly as the validation does (view 0
 the reference, 4 sources, the given cameras, the raw fused map: beta 0, the propagation left out).
 One .npz per scene holds what the propagation net reads and what it is scored against: the image,
@@ -23,27 +24,33 @@ import numpy as np
 FUSION_SEED0 = 8_000_000
 
 
-def fusion_path(out_dir: str, i: int) -> str:
-    """Where training scene i's fusion is cached."""
-    from training.synth import TRAIN_SEEDS
-    return os.path.join(out_dir, f"fusion_{TRAIN_SEEDS[FUSION_SEED0 + i]:08d}.npz")
+def scene_seed(i: int, split: str = "train") -> int:
+    """The seed of scene i of the split: training scenes from FUSION_SEED0 on, or the validation
+    split's own scenes in the order training.evaluate --val takes them (to score on its exact fusions)."""
+    from training.synth import TRAIN_SEEDS, VALIDATION_SEEDS
+    return TRAIN_SEEDS[FUSION_SEED0 + i] if split == "train" else VALIDATION_SEEDS[i]
+
+
+def fusion_path(out_dir: str, i: int, split: str = "train") -> str:
+    """Where scene i's fusion of the split is cached."""
+    return os.path.join(out_dir, f"{'fusion' if split == 'train' else 'val'}_{scene_seed(i, split):08d}.npz")
 
 
 def cache_scene(i: int, net, out_dir: str, width: int = 640, height: int = 480, sources: int = 4,
-                device: str = "cpu") -> str:
-    """Render training scene i, run the pipeline on it and write its fusion; -> the file's path."""
+                device: str = "cpu", split: str = "train") -> str:
+    """Render scene i of the split, run the pipeline on it and write its fusion; -> the file's path."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     from dels_blender.core.pipeline import reconstruct
     from training.evaluate import synth_as_scene
-    from training.synth import TRAIN_SEEDS, make_scene
-    seed = TRAIN_SEEDS[FUSION_SEED0 + i]
+    from training.synth import make_scene
+    seed = scene_seed(i, split)
     sc = make_scene(seed, num_views=sources + 1, width=width, height=height)
     scene = synth_as_scene(sc, width, height)
     cfg = DelsConfig(num_sources=sources, max_size=0, device=device, refs=[scene.names()[0]], search=SearchOptions(),
                      fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False), refine_cameras="off")
     vr = reconstruct(scene, cfg, keep_candidates=True, model=net).views[0]
     r = sc.views[0]
-    path = fusion_path(out_dir, i)
+    path = fusion_path(out_dir, i, split)
     tmp = path + ".partial"  # through a file object: np.savez would append .npz to the name
     with open(tmp, "wb") as f:
         np.savez(f, image=vr.image, depth=vr.depth.astype(np.float32), confidence=vr.confidence.astype(np.float16),
@@ -65,6 +72,8 @@ def main(argv=None):
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--count", type=int, default=100)
     ap.add_argument("--stride", type=int, default=1, help="take every stride-th scene (parallel workers)")
+    ap.add_argument("--split", choices=("train", "validation"), default="train",
+                    help="validation: the split's scenes (val_SEED.npz), to score a propagation net on them, never to train")
     ap.add_argument("--weights")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu", help="where the search runs (cpu, cuda); the scenes render on the CPU")
@@ -73,11 +82,11 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     net = load_weights(args.weights, args.device).eval()
     for i in range(args.first, args.first + args.count * args.stride, args.stride):
-        if os.path.isfile(fusion_path(args.out, i)):
+        if os.path.isfile(fusion_path(args.out, i, args.split)):
             continue
         t = time.time()
         try:
-            p = cache_scene(i, net, args.out, device=args.device)
+            p = cache_scene(i, net, args.out, device=args.device, split=args.split)
         except DelsError as e:  # e.g. parallel axes and no sparse points: the pipeline refuses it too
             print(f"scene {i} skipped: {e}", flush=True)
             continue

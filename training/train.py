@@ -40,7 +40,7 @@ import torch.nn.functional as F
 
 from dels_blender.core.config import SearchOptions, parse_iterations
 from dels_blender.core.estimate import LEVELS, ViewFeatures, estimate_depth, level_lines, refiner_offset
-from dels_blender.core.models import DelsNet, ModelConfig
+from dels_blender.core.models import DelsNet, ModelConfig, PropagationNet
 from dels_blender.core.models.refiner import REACH, SAMPLE_STEP, refiner_loss
 from dels_blender.core.search import partition_labels
 from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights, weights_info
@@ -286,6 +286,26 @@ def grow_propagation(net: DelsNet, width: int) -> DelsNet:
     return _grown(net, "propagation.", 5, propagation_width=width)
 
 
+def add_propagation_pass(net: DelsNet) -> DelsNet:
+    """The same network with one more propagation pass (architecture v7): a net that runs on the
+    last pass's depth map, starting as a copy of the last pass with its gates (and its choice's)
+    shut, so the grown file's depths are nearly the old ones while its features are already trained."""
+    if net.propagation is None:
+        raise ValueError("the weights have no propagation net to add a pass to")
+    n = net.cfg.propagation_passes
+    grown = _grown(net, f"propagation_next.{n - 1}.", 7, propagation_passes=n + 1)
+    new = grown.propagation_passes()[-1]
+    new.load_state_dict(net.propagation_passes()[-1].state_dict())
+    with torch.no_grad():
+        for group in ("gates", "choice"):
+            a, size = new.layout[group]
+            if size:
+                rows = slice(a, a + size) if group == "gates" else slice(a + size - 1, a + size)
+                new.head.weight[rows] = 0
+                new.head.bias[rows] = PropagationNet.GATE_INIT
+    return grown
+
+
 def extend_propagation(net: DelsNet, dilations: tuple[int, ...] | None = None, candidates: int | None = None,
                        planar: bool | None = None) -> DelsNet:
     """The same network with its propagation net extended (architecture v6): its steps to
@@ -295,6 +315,8 @@ def extend_propagation(net: DelsNet, dilations: tuple[int, ...] | None = None, c
     steps and choice with their gates near 0 and the planar options with a low weight, so the
     extended file's depths are nearly the old ones until trained."""
     from dataclasses import replace
+    if net.cfg.propagation_passes > 1:  # every pass has the same steps: extend before adding passes
+        raise ValueError("cannot extend a propagation net of several passes; extend it before adding passes")
     old, c0, p0 = tuple(net.cfg.propagation_dilations), net.cfg.propagation_candidates, net.cfg.propagation_planar
     dilations = old if dilations is None else tuple(int(d) for d in dilations)
     c1 = c0 if candidates is None else int(candidates)

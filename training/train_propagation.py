@@ -24,10 +24,10 @@ import time
 import numpy as np
 import torch
 
-from dels_blender.core.models.propagation import propagation_loss
+from dels_blender.core.models.propagation import propagate, propagation_loss
 from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights, weights_info
 
-from .train import GROWN_PARAMETERS, _StopRequest, carry_grown, extend_propagation, grow_propagation
+from .train import GROWN_PARAMETERS, _StopRequest, add_propagation_pass, carry_grown, extend_propagation, grow_propagation
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "checkpoint", "propagation_state.pt")
@@ -97,12 +97,24 @@ def random_crop(s: dict, h: int, w: int, rng) -> dict:
     return out
 
 
+def through_earlier_passes(net, batch: dict) -> dict:
+    """The batch with its fused depth replaced by what the passes before the last one make of it
+    (unchanged with one pass): the last pass, the one trained, learns on its real input."""
+    earlier = net.propagation_passes()[:-1]
+    if not earlier:
+        return batch
+    with torch.no_grad():
+        depth, _ = propagate(earlier, batch["image"], batch["depth"], batch["confidence"], batch["cand_depth"],
+                             batch["cand_valid"], batch["cand_confidence"])
+    return {**batch, "depth": depth}
+
+
 def held_out_scores(net, samples: list[dict], device) -> dict:
-    """Whole-map share within 2 % before / after and the loss, averaged over the held-out fusions."""
+    """Whole-map share within 2 % before / after the last pass and its loss, averaged over the held-out fusions."""
     rows = []
     with torch.no_grad():
         for s in samples:
-            rows.append(propagation_loss(net.propagation, **as_batch([s], device))[1])
+            rows.append(propagation_loss(net.propagation_passes()[-1], **through_earlier_passes(net, as_batch([s], device)))[1])
     return {f"val_{k}": round(float(np.mean([r[k] for r in rows])), 4) for k in rows[0]} if rows else {}
 
 
@@ -118,6 +130,8 @@ def main(argv=None):
     ap.add_argument("--candidates", type=int, default=None,
                     help="let the net first choose among this many of the sources' depths")
     ap.add_argument("--planar", action="store_true", help="add planar options (each direction's slope) to its steps")
+    ap.add_argument("--passes", type=int, default=0,
+                    help="add propagation passes up to this many (each a copy of the last with its gates shut); only the last is trained")
     ap.add_argument("--minutes", type=float, default=0)
     ap.add_argument("--steps", type=int, default=0)
     ap.add_argument("--lr", type=float, default=1e-3)
@@ -149,13 +163,19 @@ def main(argv=None):
         net = extend_propagation(net, dil, cands, planar)
         print(f"extended the propagation net: steps {dil}, {cands} candidates, planar options {planar} "
               f"(architecture v{net.cfg.version})")
+    while net.cfg.propagation_passes < args.passes:
+        net = add_propagation_pass(net)
+        print(f"added propagation pass {net.cfg.propagation_passes} (architecture v{net.cfg.version})")
     net.eval()
-    net.propagation.train()
-    opt = torch.optim.Adam(net.propagation.parameters(), lr=args.lr)
+    trained = net.propagation_passes()[-1]
+    trained.train()
+    if trained is not old_propagation and len(net.propagation_passes()) > 1:
+        old_propagation = net.propagation_passes()[-2]  # the new pass is a copy of it, and so are its moments
+    opt = torch.optim.Adam(trained.parameters(), lr=args.lr)
     state = {"propagation_step": 0, "propagation_seconds": 0.0}
     if os.path.isfile(args.state):
         st = torch.load(args.state, map_location=device, weights_only=True)
-        opt.load_state_dict(carried_adam_state(st["opt_p"], old_propagation, net.propagation))
+        opt.load_state_dict(carried_adam_state(st["opt_p"], old_propagation, trained))
         state.update({k: st[k] for k in state if k in st})
         for g in opt.param_groups:
             g["lr"] = args.lr
@@ -197,10 +217,10 @@ def main(argv=None):
                 break
             t0 = time.time()
             b = as_batch([random_crop(train[i], h, w, rng) for i in rng.integers(0, len(train), args.batch)], device)
-            loss, st = propagation_loss(net.propagation, **b)
+            loss, st = propagation_loss(trained, **through_earlier_passes(net, b))
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.propagation.parameters(), 5.0)
+            torch.nn.utils.clip_grad_norm_(trained.parameters(), 5.0)
             opt.step()
             state["propagation_step"] += 1
             state["propagation_seconds"] += time.time() - t0
@@ -210,9 +230,9 @@ def main(argv=None):
                 line = {"step": state["propagation_step"], "hours": round(state["propagation_seconds"] / 3600, 3),
                         **{k: round(float(np.mean([x[k] for x in hist[-20:]])), 4) for k in st}}
                 if done % args.eval_every == 0:
-                    net.propagation.eval()
+                    trained.eval()
                     line.update(held_out_scores(net, held, device))
-                    net.propagation.train()
+                    trained.train()
                 print(json.dumps(line), flush=True)
                 with open(args.log, "a") as f:
                     f.write(json.dumps(line) + "\n")

@@ -184,7 +184,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
             if fo.propagate and net.propagation is not None:
                 # the depth only: the net's own confidence is too sure of the depths it spreads into
                 # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
-                fd = propagate(net.propagation, image_tensor(ref, device), fd[None], fc[None],
+                fd = propagate(net.propagation_passes(), image_tensor(ref, device), fd[None], fc[None],
                                torch.stack(cand_d)[None], torch.stack(cand_v)[None], torch.stack(cand_c)[None])[0][0]
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()

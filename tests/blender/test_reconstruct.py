@@ -189,7 +189,11 @@ def test_cancel_leaves_scene_unchanged(tmp_path):
     scene = h.fresh()
     h.import_synth(tmp_path)
     h.select_only([_cams(scene)[0].name])
-    h.fast_core(scene).iterations = "paper"          # 2 + 2 + 4 iterations per source
+    s = h.fast_core(scene)
+    s.iterations = "paper"                           # 2 + 2 + 4 iterations per source
+    # the camera check polls cancel() on a 0.1 s clock while pycolmap works, so under load it
+    # would take more than the polls counted here: this test counts the search's alone
+    s.refine_cameras = "OFF"
     before = h.snapshot()
     polls = []
 

@@ -55,6 +55,16 @@ def test_cached_fusions_train_the_propagation_net_alone_and_resume(tmp_path, cap
     assert longer.cfg.version == 6 and longer.propagation.dilations == (1, 2, 4, 8, 16, 32, 1)
     assert longer.propagation.candidates == 2 and not longer.propagation.planar
     assert torch.load(st, weights_only=True)["propagation_step"] == 25
+    # a second pass (v7) trains alone, on what the first makes of the fusions
+    one = load_weights(w).state_dict()
+    assert train_propagation.main(["--passes", "2", "--steps", "2"] + common) == 0
+    two = load_weights(w)
+    assert two.cfg.propagation_passes == 2 and two.cfg.version == 7
+    after_pass = two.state_dict()
+    assert all(torch.equal(one[k], after_pass[k]) for k in one), "the first pass or a frozen part moved"
+    stem = "stem.0.0.weight"
+    assert not torch.equal(after_pass["propagation_next.0." + stem], one["propagation." + stem])
+    assert torch.load(st, weights_only=True)["propagation_step"] == 27
 
 
 def test_an_extended_propagation_net_keeps_what_it_learnt():
@@ -63,7 +73,7 @@ def test_an_extended_propagation_net_keeps_what_it_learnt():
     already chooses gets longer steps); steps out of the old order and a new candidate count are refused."""
     from dels_blender.core.models.propagation import propagate
     torch.manual_seed(0)
-    net = DelsNet(ModelConfig(refiner_width=8, propagation_width=8)).eval()
+    net = DelsNet(ModelConfig(refiner_width=8, propagation_width=8, version=5)).eval()
     g = torch.Generator().manual_seed(1)
     H, W = 40, 56
     depth = (2 + torch.rand(1, H, W, generator=g)) * (torch.rand(1, H, W, generator=g) > 0.1)
@@ -136,3 +146,71 @@ def test_an_extended_net_keeps_its_adam_moments_where_its_rows_go():
     s = names.index("stem.0.0.weight")
     stem, stem_was = carried["state"][s]["exp_avg"], saved["state"][s]["exp_avg"]
     assert torch.equal(stem[:, :stem_was.shape[1]], stem_was) and not stem[:, stem_was.shape[1]:].any()
+
+
+def test_a_second_propagation_pass_starts_shut_and_trains_alone(tmp_path):
+    """A pass added to a trained propagation net (v7) is a copy of it with its gates shut: the depths
+    barely move until it is trained; the CLI then trains that pass only, on what the first makes."""
+    from dels_blender.core.models.propagation import propagate
+    from training.train import add_propagation_pass
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig(refiner_width=8, propagation_width=8, propagation_planar=True, version=6)).eval()
+    g = torch.Generator().manual_seed(1)
+    H, W = 40, 56
+    depth = (2 + torch.rand(1, H, W, generator=g)) * (torch.rand(1, H, W, generator=g) > 0.1)
+    cand = (depth * (1 + 0.3 * torch.rand(1, 3, H, W, generator=g))) * (torch.rand(1, 3, H, W, generator=g) > 0.2)
+    args = (torch.rand(1, 3, H, W, generator=g), depth, torch.rand(1, H, W, generator=g), cand, cand > 0)
+    with torch.no_grad():  # a "trained" first pass with its gates open
+        for p in net.propagation.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+        net.propagation.head.bias.copy_(torch.randn(net.propagation.head.bias.shape, generator=g))
+        d1, _ = propagate(net.propagation_passes(), *args)
+    two = add_propagation_pass(net).eval()
+    assert two.cfg.version == 7 and two.cfg.propagation_passes == 2 and len(two.propagation_passes()) == 2
+    ok = depth > 0
+    with torch.no_grad():
+        d2, _ = propagate(two.propagation_passes(), *args)
+        again, _ = propagate([two.propagation, two.propagation], *args)  # the copy with its gates open
+    assert ((d1[ok] - depth[ok]).abs() / depth[ok]).max() > 0.02, "the first pass did nothing: a weak test"
+    assert ((d2[ok] - d1[ok]).abs() / d1[ok]).max() < 5e-3
+    assert ((again[ok] - d1[ok]).abs() / d1[ok]).max() > 0.02, "shutting the gates changed nothing: a weak test"
+    w = str(tmp_path / "two.safetensors")
+    save_weights(two, w, {})
+    back = load_weights(w)
+    assert back.cfg.propagation_passes == 2 and all(
+        torch.equal(a, b) for a, b in zip(back.state_dict().values(), two.state_dict().values()))
+    try:
+        extend_propagation(two, (1, 2, 4, 8, 16, 32, 1))
+    except ValueError as e:
+        assert "several passes" in str(e)
+    else:
+        raise AssertionError("a net of two passes was extended")
+
+
+def test_the_split_s_cached_fusions_score_a_propagation_net(tmp_path, capsys):
+    """fusion_cache --split validation caches the split's own scenes (never training ones) and
+    score_propagation scores a file's passes on them as evaluate counts it: 0 passes change nothing,
+    the β filter only drops depths."""
+    from training import score_propagation
+    from training.synth import is_validation_seed
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig(refiner_width=8, propagation_width=8, version=6)).eval()
+    with torch.no_grad():  # gates open, so that the pass moves depths
+        net.propagation.head.bias.copy_(torch.randn(net.propagation.head.bias.shape))
+    w = str(tmp_path / "w.safetensors")
+    save_weights(net, w, {})
+    data = tmp_path / "val"
+    data.mkdir()
+    path = fusion_cache.cache_scene(0, load_weights(w), str(data), width=96, height=72, sources=2, split="validation")
+    seed = int(np.load(path)["seed"])
+    assert is_validation_seed(seed) and os.path.basename(path) == f"val_{seed:08d}.npz"
+    assert fusion_cache.fusion_path(str(data), 0) != path  # the training scene 0 is another file
+
+    def score(*extra):
+        assert score_propagation.main(["--weights", w, "--data", str(data / "val_*.npz"), "--threads", "1", *extra]) is None
+        return json.loads(capsys.readouterr().out.splitlines()[-1])
+
+    none, moved, unfiltered = score("--passes", "0"), score(), score("--beta", "0")
+    assert none["files"] == 1 and all(none[k] == none[f"before_{k}"] for k in score_propagation.KEYS)
+    assert moved["before_ca<2%"] == none["before_ca<2%"] and moved["ca<5%"] != none["ca<5%"]
+    assert unfiltered["before_ca<5%"] >= moved["before_ca<5%"] and unfiltered["before_ca<5%"] > 0

@@ -14,9 +14,10 @@ from .refiner import SubpixelRefiner
 
 # 2: correlation-profile skip to the partition logits; 3: level-0 detail branch in the FPN;
 # 4: the sub-pixel refiner after the search; 5: the propagation net on the fused depth map;
-# 6: the propagation net's steps (their dilations), its choice among the candidates and its planar options
-ARCH_VERSION = 6
-READABLE_VERSIONS = (2, 3, 4, 5, 6)  # an older file is a version-6 network without the parts it predates
+# 6: the propagation net's steps (their dilations), its choice among the candidates and its planar options;
+# 7: more than one propagation pass, each a net of its own on the previous one's depth map
+ARCH_VERSION = 7
+READABLE_VERSIONS = (2, 3, 4, 5, 6, 7)  # an older file is a version-7 network without the parts it predates
 
 
 @dataclass
@@ -34,6 +35,7 @@ class ModelConfig:
     propagation_dilations: tuple[int, ...] = PropagationNet.DILATIONS  # its steps (the v5 ones before v6)
     propagation_candidates: int = 0  # how many sources' depths it chooses among first; 0 = none (before v6)
     propagation_planar: bool = False  # whether its steps may also extend each direction's slope (v6)
+    propagation_passes: int = 1  # how many propagation nets run in turn, each on the last one's depth (v7)
     version: int = ARCH_VERSION
 
     def to_dict(self) -> dict:
@@ -55,12 +57,14 @@ class ModelConfig:
                            propagation_dilations=tuple(int(x) for x in d.get("propagation_dilations", PropagationNet.DILATIONS)),
                            propagation_candidates=int(d.get("propagation_candidates", 0)),
                            propagation_planar=bool(d.get("propagation_planar", False)),
+                           propagation_passes=int(d.get("propagation_passes", 1)),
                            version=int(d["version"]))
 
 
 class DelsNet(nn.Module):
-    """Holds fpn, ernets[j] for levels j = 0 (full), 1 (half), 2 (quarter), cnet, refiner and
-    propagation (None without one)."""
+    """Holds fpn, ernets[j] for levels j = 0 (full), 1 (half), 2 (quarter), cnet, refiner,
+    propagation (None without one) and propagation_next, the nets of the passes after the first
+    (empty with one pass or none)."""
 
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
@@ -72,8 +76,14 @@ class DelsNet(nn.Module):
         self.cnet = CNet(c.cnet_width)
         self.refiner = (SubpixelRefiner(c.feature_widths[0], c.refiner_width)
                         if c.refiner_width else None)
-        self.propagation = (PropagationNet(c.propagation_width, c.propagation_dilations, c.propagation_candidates, c.propagation_planar)
-                            if c.propagation_width else None)
+        make = lambda: PropagationNet(c.propagation_width, c.propagation_dilations, c.propagation_candidates,  # noqa: E731
+                                      c.propagation_planar)
+        self.propagation = make() if c.propagation_width else None
+        self.propagation_next = nn.ModuleList([make() for _ in range(c.propagation_passes - 1)] if c.propagation_width else [])
+
+    def propagation_passes(self) -> list[PropagationNet]:
+        """The propagation nets in the order they run (empty without a propagation net)."""
+        return [self.propagation, *self.propagation_next] if self.propagation is not None else []
 
 
 __all__ = ["DelsNet", "ModelConfig", "ERNet", "CNet", "FeaturePyramid", "SubpixelRefiner", "PropagationNet", "sample_along_line", "ARCH_VERSION", "READABLE_VERSIONS"]

@@ -182,15 +182,22 @@ class PropagationNet(nn.Module):
         return ld[:, 0], prior + conf_logit[:, 0]
 
 
-def propagate(net: PropagationNet, image, depth, confidence, cand_depth, cand_valid, cand_confidence=None):
+def propagate(net, image, depth, confidence, cand_depth, cand_valid, cand_confidence=None):
     """The corrected fused depth and its confidence, [B, H, W] each (0 where the input had none);
-    cand_confidence [B, N, H, W] is needed by a net that chooses among the candidates."""
-    x, rel, med, valid, crel, cok = propagation_inputs(image, depth, confidence, cand_depth, cand_valid,
-                                                       cand_confidence, net.candidates)
-    rel, logit = net(x, rel, confidence, crel, cok)
-    new = torch.exp(rel + med.view(-1, 1, 1)).to(depth.dtype)
-    return (torch.where(valid, new, torch.zeros_like(depth)),
-            torch.where(valid, torch.sigmoid(logit).to(confidence.dtype), torch.zeros_like(confidence)))
+    `net` a PropagationNet or the list of a file's passes (DelsNet.propagation_passes), each run
+    on the depth the one before left, with the fused confidence and the candidates as they were (the
+    confidence returned is the last pass's); cand_confidence [B, N, H, W] is needed by a net that
+    chooses among the candidates."""
+    nets = [net] if isinstance(net, PropagationNet) else list(net)
+    conf = confidence
+    for p in nets:
+        x, rel, med, valid, crel, cok = propagation_inputs(image, depth, confidence, cand_depth, cand_valid,
+                                                           cand_confidence, p.candidates)
+        rel, logit = p(x, rel, confidence, crel, cok)
+        new = torch.exp(rel + med.view(-1, 1, 1)).to(depth.dtype)
+        depth = torch.where(valid, new, torch.zeros_like(depth))
+        conf = torch.where(valid, torch.sigmoid(logit).to(confidence.dtype), torch.zeros_like(confidence))
+    return depth, conf
 
 
 def propagation_loss(net: PropagationNet, image, depth, confidence, cand_depth, cand_valid, gt,

@@ -1,0 +1,71 @@
+"""Score a weights file's propagation passes on cached fusions: the share of ground-truth pixels within
+1 / 2 / 5 % before and after, per file and averaged, the way training.evaluate counts it (missing
+depths are failures).
+
+    python -m training.fusion_cache --out VAL --split validation --count 8
+    python -m training.score_propagation --weights W --data 'VAL/val_*.npz'       # = evaluate --val 8
+    python -m training.score_propagation --weights W --data 'DATA/fusion_*0.npz'  # train_propagation's held-out files
+
+Minutes instead of the half hour of `training.evaluate --val 8`, since the search and fusion are cached:
+what lets a session compare propagation nets on the split itself.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import sys
+
+import numpy as np
+import torch
+
+from dels_blender.core.config import FusionOptions
+from dels_blender.core.models.propagation import propagate
+from dels_blender.core.weights_io import BUNDLED, load_weights
+
+from .evaluate import depth_metrics
+from .train_propagation import as_batch, load_fusion
+
+KEYS = ("ca<1%", "ca<2%", "ca<5%")
+
+
+def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOptions.beta) -> dict:
+    """Before / after scores of one fusion; `passes` (default: all of the file's) how many passes run;
+    depths whose fused C-Net confidence is below beta are dropped, as the pipeline's β filter does."""
+    s = load_fusion(path)
+    b = as_batch([s], device)
+    nets = net.propagation_passes()[:passes]
+    with torch.no_grad():
+        depth, _ = propagate(nets, b["image"], b["depth"], b["confidence"], b["cand_depth"], b["cand_valid"],
+                             b["cand_confidence"])
+    keep = s["confidence"].astype(np.float32) >= beta
+    before = depth_metrics(np.where(keep, s["depth"], 0), s["gt"])
+    after = depth_metrics(np.where(keep, depth[0].cpu().numpy(), 0), s["gt"])
+    return {"seed": s["seed"], **{f"before_{k}": round(100 * before[k], 2) for k in KEYS},
+            **{k: round(100 * after[k], 2) for k in KEYS}}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", default=BUNDLED)
+    ap.add_argument("--data", required=True, help="glob of training.fusion_cache files")
+    ap.add_argument("--passes", type=int, default=None, help="run only the first N passes")
+    ap.add_argument("--beta", type=float, default=FusionOptions.beta, help="the β filter (0: none)")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    paths = sorted(glob.glob(args.data))
+    if not paths:
+        sys.exit(f"error: no fusion files match {args.data}")
+    net = load_weights(args.weights, args.device).eval()
+    rows = [score_file(net, p, args.device, args.passes, args.beta) for p in paths]
+    for r in rows:
+        print(json.dumps(r))
+    mean = {k: round(float(np.mean([r[k] for r in rows])), 2) for k in rows[0] if k != "seed"}
+    print(json.dumps({"files": len(rows), **mean}))
+
+
+if __name__ == "__main__":
+    main()
