@@ -1,13 +1,15 @@
-"""Train the propagation net (architecture v5) on cached fusions; resumable from the committed checkpoint.
+"""Train the propagation net (architecture v5; passes since v7) on cached fusions; resumable from the committed checkpoint.
 
     python -m training.fusion_cache --out DATA --count 200                 # the data (not committed)
     python -m training.train_propagation --data DATA --minutes 30          # continue training
     python -m training.train_propagation --data DATA --grow 16 --minutes 30  # add the net to a v4 file
+    python -m training.train_propagation --data DATA --passes 2 --minutes 30 # add a second pass (v7), train it alone
 
 Everything else in the weights file stays frozen: the net learns on what the shipped search and
-fusion produce. Per step a batch of random crops (random horizontal flips) of the cached 640x480
-fusions; the loss is propagation.propagation_loss. Every file whose seed ends in 0 is held out and
-scored whole every --eval-every steps (share of ground-truth pixels within 2 % before and after).
+fusion produce; of a file with several passes only the last trains, on what the earlier ones make.
+Per step a batch of random crops (random horizontal flips) of the cached 640x480 fusions; the loss
+is propagation.propagation_loss. Every file whose seed ends in 0 is held out and scored whole every
+--eval-every steps (share of ground-truth pixels within 2 % before and after).
 Ctrl-C or SIGTERM saves weights and optimiser state of the last step and exits. The optimiser state
 and step counter go to training/checkpoint/propagation_state.pt (the ER-Net's train_state.pt is
 left alone).
