@@ -161,7 +161,6 @@ def main(argv=None):
     planar = net.cfg.propagation_planar or args.planar
     if (dil != tuple(net.cfg.propagation_dilations) or cands != net.cfg.propagation_candidates
             or planar != net.cfg.propagation_planar):
-        old_propagation = net.propagation
         net = extend_propagation(net, dil, cands, planar)
         print(f"extended the propagation net: steps {dil}, {cands} candidates, planar options {planar} "
               f"(architecture v{net.cfg.version})")
@@ -171,8 +170,9 @@ def main(argv=None):
     net.eval()
     trained = net.propagation_passes()[-1]
     trained.train()
-    if trained is not old_propagation and len(net.propagation_passes()) > 1:
-        old_propagation = net.propagation_passes()[-2]  # the new pass is a copy of it, and so are its moments
+    if len(net.propagation_passes()) > 1:
+        # the state holds the moments of the last pass, or of the pass a new one was copied from: same shapes
+        old_propagation = net.propagation_passes()[-2]
     opt = torch.optim.Adam(trained.parameters(), lr=args.lr)
     state = {"propagation_step": 0, "propagation_seconds": 0.0}
     if os.path.isfile(args.state):
