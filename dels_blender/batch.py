@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--no-subpartition] [--no-refiner] [--no-propagation] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--no-subpartition] [--no-refiner] [--no-propagation] [--no-plane-fill] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
         [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
@@ -46,6 +46,9 @@ def _parser():
                    help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
     p.add_argument("--no-propagation", action="store_true",
                    help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
+    p.add_argument("--no-plane-fill", action="store_true",
+                   help="leave textureless regions as the search and propagation left them instead of filling them "
+                        "with the plane their confident surroundings agree on")
     p.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
@@ -140,6 +143,8 @@ def run(argv) -> None:
         s.propagation = False
     if args.paper_fusion:
         s.coherent_fusion = False
+    if args.no_plane_fill:
+        s.plane_fill = False
     if args.refine_cameras is not None:
         s.refine_cameras = args.refine_cameras.upper()
     prefs = bpy.context.preferences.addons[addon].preferences

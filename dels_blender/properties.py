@@ -35,6 +35,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Learned Propagation", default=True,
         description="Let the weights' propagation net correct each view's fused depth from its neighbourhood "
                     "(where the weights have one); off: the fused depth as the search left it")
+    plane_fill: BoolProperty(
+        name="Fill Flat Regions", default=True,
+        description="Give textureless regions (plain walls, floors) the plane their confident surroundings "
+                    "agree on; off: leave them as the search and propagation left them")
     coherent_fusion: BoolProperty(
         name="Coherent Fusion", default=True,
         description="Of each view's per-source depths prefer those that agree with their neighbourhood; "
@@ -94,7 +98,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
                                  subpartition=self.subpartition, refiner=self.refiner),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
-                                 coherent=self.coherent_fusion, propagate=self.propagation),
+                                 coherent=self.coherent_fusion, propagate=self.propagation,
+                                 plane_fill=self.plane_fill),
         )
 
 

@@ -294,16 +294,17 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 
 
 def evaluate_sample(weights=None, model=None, betas=(), search=None, coherent=True,
-                    refine_cameras=None, propagate=True) -> dict:
+                    refine_cameras=None, propagate=True, plane_fill=True) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px);
     `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it,
-    coherent=False the paper's per-view fusion rule, propagate=False the fusion without the propagation net, refine_cameras the camera refinement mode (None: the
+    coherent=False the paper's per-view fusion rule, propagate=False the fusion without the propagation net,
+    plane_fill=False without the plane fill, refine_cameras the camera refinement mode (None: the
     pipeline's default)."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), search=search or SearchOptions(),
-                     fusion=FusionOptions(fuse_all=False, coherent=coherent, propagate=propagate),
+                     fusion=FusionOptions(fuse_all=False, coherent=coherent, propagate=propagate, plane_fill=plane_fill),
                      refine_cameras=DelsConfig().refine_cameras if refine_cameras is None else refine_cameras)
     return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
@@ -336,6 +337,8 @@ def main(argv=None):
                     help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
     ap.add_argument("--no-propagation", action="store_true",
                     help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
+    ap.add_argument("--no-plane-fill", action="store_true",
+                    help="leave textureless regions as the search and propagation left them (no plane fill)")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,
@@ -351,7 +354,7 @@ def main(argv=None):
                            refiner=not args.no_refiner)
     model = load_weights(args.weights, "cpu")
     fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion,
-                           propagate=not args.no_propagation)
+                           propagate=not args.no_propagation, plane_fill=not args.no_plane_fill)
     report = {}
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
@@ -388,11 +391,12 @@ def main(argv=None):
                 scene, gts, cfg, previews=args.previews, model=model, betas=betas)
     if args.sample:
         report["sample"] = evaluate_sample(model=model, betas=betas, search=search, coherent=fusion.coherent,
-                                           refine_cameras=args.refine_cameras, propagate=fusion.propagate)
+                                           refine_cameras=args.refine_cameras, propagate=fusion.propagate,
+                                           plane_fill=fusion.plane_fill)
         # the shipped claim is written only for the shipped weights under the default search, fusion
         # and cameras
         if (not args.weights and search == SearchOptions() and fusion.coherent == FusionOptions().coherent
-                and fusion.propagate and args.refine_cameras == DelsConfig().refine_cameras):
+                and fusion.propagate and fusion.plane_fill and args.refine_cameras == DelsConfig().refine_cameras):
             keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
             with open(SAMPLE_METRICS, "w") as f:

@@ -1,6 +1,6 @@
-"""Score a weights file's propagation passes on cached fusions: the share of ground-truth pixels within
-1 / 2 / 5 % before and after, per file and averaged, the way training.evaluate counts it (missing
-depths are failures).
+"""Score a weights file's propagation passes, and the plane fill after them, on cached fusions: the share
+of ground-truth pixels within 1 / 2 / 5 % before and after, per file and averaged, the way
+training.evaluate counts it (missing depths are failures).
 
     python -m training.fusion_cache --out VAL --split validation --count 8
     python -m training.score_propagation --weights W --data 'VAL/val_*.npz'       # = evaluate --val 8
@@ -21,6 +21,7 @@ import torch
 
 from dels_blender.core.config import FusionOptions
 from dels_blender.core.models.propagation import propagate
+from dels_blender.core.plane_fill import fill_planes
 from dels_blender.core.weights_io import BUNDLED, load_weights
 
 from .evaluate import depth_metrics
@@ -29,18 +30,23 @@ from .train_propagation import as_batch, load_fusion
 KEYS = ("ca<1%", "ca<2%", "ca<5%")
 
 
-def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOptions.beta) -> dict:
-    """Before / after scores of one fusion; `passes` (default: all of the file's) how many passes run;
-    depths whose fused C-Net confidence is below beta are dropped, as the pipeline's β filter does."""
+def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOptions.beta,
+               plane_fill: bool = FusionOptions.plane_fill) -> dict:
+    """Before / after scores of one fusion; `passes` (default: all of the file's) how many passes run,
+    then the plane fill (unless plane_fill is False); depths whose confidence is below beta are dropped,
+    as the pipeline's β filter does (the fused C-Net confidence, or the plane's where it filled)."""
     s = load_fusion(path)
     b = as_batch([s], device)
     nets = net.propagation_passes()[:passes]
     with torch.no_grad():
         depth, _ = propagate(nets, b["image"], b["depth"], b["confidence"], b["cand_depth"], b["cand_valid"],
                              b["cand_confidence"])
-    keep = s["confidence"].astype(np.float32) >= beta
-    before = depth_metrics(np.where(keep, s["depth"], 0), s["gt"])
-    after = depth_metrics(np.where(keep, depth[0].cpu().numpy(), 0), s["gt"])
+    conf = s["confidence"].astype(np.float32)
+    before = depth_metrics(np.where(conf >= beta, s["depth"], 0), s["gt"])
+    depth = depth[0].cpu().numpy()
+    if plane_fill:
+        depth, conf, _ = fill_planes(s["image"], depth, conf, s["cand_depth"], s["cand_confidence"].astype(np.float32))
+    after = depth_metrics(np.where(conf >= beta, depth, 0), s["gt"])
     return {"seed": s["seed"], **{f"before_{k}": round(100 * before[k], 2) for k in KEYS},
             **{k: round(100 * after[k], 2) for k in KEYS}}
 
@@ -51,6 +57,7 @@ def main(argv=None):
     ap.add_argument("--data", required=True, help="glob of training.fusion_cache files")
     ap.add_argument("--passes", type=int, default=None, help="run only the first N passes")
     ap.add_argument("--beta", type=float, default=FusionOptions.beta, help="the β filter (0: none)")
+    ap.add_argument("--no-plane-fill", action="store_true", help="score the propagation alone, without the plane fill")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
@@ -60,7 +67,7 @@ def main(argv=None):
     if not paths:
         sys.exit(f"error: no fusion files match {args.data}")
     net = load_weights(args.weights, args.device).eval()
-    rows = [score_file(net, p, args.device, args.passes, args.beta) for p in paths]
+    rows = [score_file(net, p, args.device, args.passes, args.beta, not args.no_plane_fill) for p in paths]
     for r in rows:
         print(json.dumps(r))
     mean = {k: round(float(np.mean([r[k] for r in rows])), 2) for k in rows[0] if k != "seed"}

@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
     r.add_argument("--no-propagation", action="store_true",
                    help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
+    r.add_argument("--no-plane-fill", action="store_true",
+                   help="leave textureless regions as the search and propagation left them instead of filling them "
+                        "with the plane their confident surroundings agree on")
     r.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
@@ -88,7 +91,8 @@ def run_reconstruct(args) -> int:
                      search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations],
                                          subpartition=not args.no_subpartition, refiner=not args.no_refiner),
                      fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
-                                          coherent=not args.paper_fusion, propagate=not args.no_propagation))
+                                          coherent=not args.paper_fusion, propagate=not args.no_propagation,
+                                          plane_fill=not args.no_plane_fill))
     progress, close = _progress_bar(args.quiet)
     try:
         result = reconstruct(scene, cfg, progress=progress)

@@ -57,6 +57,9 @@ class FusionOptions:
     # fused depth map from its image, confidence and neighbourhood (models/propagation.py); the
     # fused confidence stays what beta filters
     propagate: bool = True
+    # then textureless regions take the plane their confident surroundings agree on (plane_fill.py,
+    # our addition: the matcher has nothing to find there and the propagation does not reach across)
+    plane_fill: bool = True
     beta: float = 0.1             # confidence filter for points
     max_reproj_error: float = 1.0  # px, multi-view consistency
     max_depth_error: float = 0.01  # relative, multi-view consistency

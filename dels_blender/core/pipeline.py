@@ -18,6 +18,7 @@ from .initial_depth import initial_depth
 from .io.images import prepare_view
 from .models import DelsNet
 from .models.propagation import propagate
+from .plane_fill import fill_planes
 from .results import PointCloud, ReconstructionResult, ViewResult
 from .scene import Scene, View
 from .view_selection import select_sources
@@ -186,6 +187,11 @@ def reconstruct(scene: Scene, config: DelsConfig,
                 # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
                 fd = propagate(net.propagation_passes(), image_tensor(ref, device), fd[None], fc[None],
                                torch.stack(cand_d)[None], torch.stack(cand_v)[None], torch.stack(cand_c)[None])[0][0]
+            if fo.plane_fill:
+                cd = torch.where(torch.stack(cand_v), torch.stack(cand_d), torch.zeros_like(fd))
+                pd, pc, _ = fill_planes(ref.image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
+                                        cd.float().cpu().numpy(), torch.stack(cand_c).float().cpu().numpy())
+                fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()
             confm = fc.float().cpu().numpy()

@@ -73,6 +73,7 @@ def test_reconstruct_outputs(tmp_path):
     assert cfg["search"]["refiner"] is True          # the default: the weights' refiner, where they have one
     assert cfg["fusion"]["coherent"] is True         # the default: coherent per-view fusion
     assert cfg["fusion"]["propagate"] is True        # the default: the weights' propagation, where they have one
+    assert cfg["fusion"]["plane_fill"] is True       # the default: flat regions take their surroundings' plane
     # the default checks the cameras against the photos; Blender's own cameras agree and are kept
     assert cfg["refine_cameras"] == "auto"
     assert summ["camera_refinement"]["agree"] and summ["camera_refinement"]["refined"] == []
