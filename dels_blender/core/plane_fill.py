@@ -7,9 +7,9 @@ not cross them. Such regions are mostly planes (floors, walls, box faces). Here 
 connected regions of low gradient; for each large one a plane is fitted by RANSAC to the confident
 depths (the fused one and every source's) in and around it, in inverse depth, which is affine in the
 pixel coordinates for any pinhole camera: 1/z = a·u + b·v + c. Where the plane explains enough of
-them, the region's pixels that are not confident take the plane's depth (or keep theirs where it is
-on the plane) and the share of the confident depths it explains as their confidence (what the β
-filter then reads).
+them, the region's pixels that the β filter would drop take the plane's depth (or keep theirs where
+it is on the plane) and the share of the confident depths it explains as their confidence (what the
+β filter then reads); the depths it keeps stay.
 numpy and OpenCV only.
 """
 from __future__ import annotations
@@ -26,8 +26,10 @@ class PlaneFillOptions:
 
     gradient: float = 6.0        # grey levels per pixel (after a σ = 1.5 px blur) below which a pixel is flat
     min_area: float = 0.005      # share of the image a flat region needs to be filled
+    min_brightness: float = 24.0  # mean grey level below which a flat region is left alone: unlit, most often an
+    #                               empty background (an object photographed against black cloth) or a dark shadow
     ring: int = 4                # px around the region whose depths count as its evidence too
-    confident: float = 0.5       # confidence from which a depth is evidence, and above which it is kept
+    confident: float = 0.5       # confidence from which a depth is evidence
     support: float = 0.15        # share of the evidence the plane must explain
     tol: float = 0.01            # relative depth: a depth the plane explains
     min_evidence: int = 200      # confident depths a region needs
@@ -70,9 +72,12 @@ def fit_plane(u: np.ndarray, v: np.ndarray, w: np.ndarray, opts: PlaneFillOption
 
 
 def fill_planes(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray, cand_depth: np.ndarray,
-                cand_confidence: np.ndarray, opts: PlaneFillOptions | None = None, seed: int = 0):
+                cand_confidence: np.ndarray, beta: float, opts: PlaneFillOptions | None = None, seed: int = 0):
     """image [H, W, 3] uint8, depth and confidence [H, W] (depth 0 = none), the sources' candidate depths
-    and confidences [N, H, W] -> (depth, confidence, pixels filled). Deterministic for a given seed."""
+    and confidences [N, H, W] -> (depth, confidence, pixels filled). Only the pixels that the β filter
+    (confidence below beta) would drop, or that have no depth, are filled: the kept ones stay as they
+    are, which on the real room costs less than letting the plane overrule unconfident matches (the
+    C-Net ranks errors poorly on real photos: MODEL.md, Session 24). Deterministic for a given seed."""
     opts = opts or PlaneFillOptions()
     H, W = depth.shape
     rng = np.random.default_rng(seed)
@@ -81,7 +86,10 @@ def fill_planes(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray, ca
     evidence = [(depth, confidence)] + list(zip(cand_depth, cand_confidence))
     kernel = np.ones((2 * opts.ring + 1,) * 2, np.uint8)
     filled = 0
+    grey = image.mean(-1)
     for m in flat_regions(image, opts.gradient, int(opts.min_area * H * W)):
+        if grey[m].mean() < opts.min_brightness:
+            continue
         around = cv2.dilate(m.astype(np.uint8), kernel) > 0
         pts = [(uu[k], vv[k], 1.0 / d[k]) for d, c in evidence for k in [around & (d > 0) & (c >= opts.confident)]]
         u, v, w = (np.concatenate(x) for x in zip(*pts))
@@ -98,10 +106,10 @@ def fill_planes(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray, ca
             continue  # the plane passes behind the camera inside the region: not a surface seen here
         dp = (1.0 / wp).astype(depth.dtype)
         cur, cc = depth[m], confidence[m]
-        confident = (cur > 0) & (cc >= opts.confident)
+        kept = (cur > 0) & (cc >= beta)
         on_plane = (cur > 0) & (np.abs(cur - dp) < opts.tol * dp)
-        # a confident depth stays as it is; the others end on the plane, with the plane's evidence as their confidence
-        out[m] = np.where(confident | on_plane, cur, dp)
-        out_conf[m] = np.where(confident, cc, np.maximum(cc, share).astype(confidence.dtype))
-        filled += int((~confident & ~on_plane).sum())
+        # a kept depth stays as it is; the others end on the plane, with the plane's evidence as their confidence
+        out[m] = np.where(kept | on_plane, cur, dp)
+        out_conf[m] = np.where(kept, cc, np.maximum(cc, share).astype(confidence.dtype))
+        filled += int((~kept & ~on_plane).sum())
     return out, out_conf, filled
