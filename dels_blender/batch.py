@@ -47,8 +47,8 @@ def _parser():
     p.add_argument("--no-propagation", action="store_true",
                    help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
     p.add_argument("--no-plane-fill", action="store_true",
-                   help="leave textureless regions as the search and propagation left them instead of filling them "
-                        "with the plane their confident surroundings agree on")
+                   help="leave textureless regions as the search and propagation left them instead of giving the "
+                        "depths the β filter would drop there the plane their confident surroundings agree on")
     p.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")

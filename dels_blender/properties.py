@@ -37,8 +37,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
                     "(where the weights have one); off: the fused depth as the search left it")
     plane_fill: BoolProperty(
         name="Fill Flat Regions", default=True,
-        description="Give textureless regions (plain walls, floors) the plane their confident surroundings "
-                    "agree on; off: leave them as the search and propagation left them")
+        description="Where the confidence filter would drop the depth of a textureless region (a plain wall, "
+                    "a floor), give it the plane the region's confident surroundings agree on; off: drop it")
     coherent_fusion: BoolProperty(
         name="Coherent Fusion", default=True,
         description="Of each view's per-source depths prefer those that agree with their neighbourhood; "

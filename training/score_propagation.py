@@ -45,7 +45,7 @@ def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOp
     before = depth_metrics(np.where(conf >= beta, s["depth"], 0), s["gt"])
     depth = depth[0].cpu().numpy()
     if plane_fill:
-        depth, conf, _ = fill_planes(s["image"], depth, conf, s["cand_depth"], s["cand_confidence"].astype(np.float32), beta)
+        depth, conf, _ = fill_planes(s["image"], depth, conf, s["cand_depth"], s["cand_confidence"].astype(np.float32))
     after = depth_metrics(np.where(conf >= beta, depth, 0), s["gt"])
     return {"seed": s["seed"], **{f"before_{k}": round(100 * before[k], 2) for k in KEYS},
             **{k: round(100 * after[k], 2) for k in KEYS}}

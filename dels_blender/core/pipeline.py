@@ -190,8 +190,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
             if fo.plane_fill:
                 cd = torch.where(torch.stack(cand_v), torch.stack(cand_d), torch.zeros_like(fd))
                 pd, pc, _ = fill_planes(ref.image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
-                                        cd.float().cpu().numpy(), torch.stack(cand_c).float().cpu().numpy(),
-                                        config.fusion.beta)
+                                        cd.float().cpu().numpy(), torch.stack(cand_c).float().cpu().numpy())
                 fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()

@@ -30,6 +30,9 @@ class PlaneFillOptions:
     #                               empty background (an object photographed against black cloth) or a dark shadow
     ring: int = 4                # px around the region whose depths count as its evidence too
     confident: float = 0.5       # confidence from which a depth is evidence
+    # confidence below which a depth may be replaced: the default β filter's (FusionOptions.beta), fixed, so that a
+    # run's figures at any β filter are those of the one fill (training.evaluate scores several βs from one run)
+    replace_below: float = 0.1
     support: float = 0.15        # share of the evidence the plane must explain
     tol: float = 0.01            # relative depth: a depth the plane explains
     min_evidence: int = 200      # confident depths a region needs
@@ -72,11 +75,11 @@ def fit_plane(u: np.ndarray, v: np.ndarray, w: np.ndarray, opts: PlaneFillOption
 
 
 def fill_planes(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray, cand_depth: np.ndarray,
-                cand_confidence: np.ndarray, beta: float, opts: PlaneFillOptions | None = None, seed: int = 0):
+                cand_confidence: np.ndarray, opts: PlaneFillOptions | None = None, seed: int = 0):
     """image [H, W, 3] uint8, depth and confidence [H, W] (depth 0 = none), the sources' candidate depths
-    and confidences [N, H, W] -> (depth, confidence, pixels filled). Only the pixels that the β filter
-    (confidence below beta) would drop, or that have no depth, are filled: the kept ones stay as they
-    are, which on the real room costs less than letting the plane overrule unconfident matches (the
+    and confidences [N, H, W] -> (depth, confidence, pixels filled). Only the pixels that the default β
+    filter would drop (confidence below opts.replace_below), or that have no depth, are filled: the
+    kept ones stay as they are, which on the real room costs less than letting the plane overrule unconfident matches (the
     C-Net ranks errors poorly on real photos: MODEL.md, Session 24). Deterministic for a given seed."""
     opts = opts or PlaneFillOptions()
     H, W = depth.shape
@@ -106,7 +109,7 @@ def fill_planes(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray, ca
             continue  # the plane passes behind the camera inside the region: not a surface seen here
         dp = (1.0 / wp).astype(depth.dtype)
         cur, cc = depth[m], confidence[m]
-        kept = (cur > 0) & (cc >= beta)
+        kept = (cur > 0) & (cc >= opts.replace_below)
         on_plane = (cur > 0) & (np.abs(cur - dp) < opts.tol * dp)
         # a kept depth stays as it is; the others end on the plane, with the plane's evidence as their confidence
         out[m] = np.where(kept | on_plane, cur, dp)
