@@ -3,11 +3,13 @@ of ground-truth pixels within 1 / 2 / 5 % before and after, per file and average
 training.evaluate counts it (missing depths are failures).
 
     python -m training.fusion_cache --out VAL --split validation --count 8
-    python -m training.score_propagation --weights W --data 'VAL/val_*.npz'       # = evaluate --val 8
+    python -m training.score_propagation --weights W --data 'VAL/val_*.npz'       # = evaluate --val 8 (*)
     python -m training.score_propagation --weights W --data 'DATA/fusion_*0.npz'  # train_propagation's held-out files
 
 Minutes instead of the half hour of `training.evaluate --val 8`, since the search and fusion are cached:
-what lets a session compare propagation nets on the split itself.
+what lets a session compare propagation nets on the split itself. (*) Exactly without the plane fill
+(--no-plane-fill); with it within about 0.1, since the cache holds the confidences in float16 and the
+fill's RANSAC then draws some other samples (session 24: 54.41 against 54.5 within 2 %).
 """
 from __future__ import annotations
 

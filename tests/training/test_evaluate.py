@@ -120,15 +120,16 @@ def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):
 
 
 def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
-    """--sample --iterations reaches the search, --paper-fusion the fusion and --refine-cameras the
-    cameras, and only the default search, fusion and cameras may rewrite the shipped claim
+    """--sample --iterations reaches the search, --paper-fusion and --no-plane-fill the fusion and
+    --refine-cameras the cameras, and only the default search, fusion and cameras may rewrite the shipped claim
     (sample_metrics.json); the scoring itself is replaced here, the plumbing is real."""
     from dels_blender.core.config import ITERATION_PRESETS
 
     seen = []
 
-    def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None, propagate=True):
-        seen.append((search.iterations, coherent, refine_cameras))
+    def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None, propagate=True,
+                    plane_fill=True):
+        seen.append((search.iterations, coherent, refine_cameras, plane_fill))
         assert propagate
         return {"ca<2%": 0.5}
 
@@ -137,15 +138,17 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     monkeypatch.setattr(ev, "evaluate_sample", fake_sample)
     monkeypatch.setattr(ev, "SAMPLE_METRICS", str(claim))
     ev.main(["--sample", "--iterations", "fast"])
-    assert seen == [(ITERATION_PRESETS["fast"], True, "auto")] and claim.read_text() == "{}"
+    assert seen == [(ITERATION_PRESETS["fast"], True, "auto", True)] and claim.read_text() == "{}"
     ev.main(["--sample", "--paper-fusion"])
-    assert seen[-1] == (ITERATION_PRESETS["paper"], False, "auto") and claim.read_text() == "{}"
+    assert seen[-1] == (ITERATION_PRESETS["paper"], False, "auto", True) and claim.read_text() == "{}"
+    ev.main(["--sample", "--no-plane-fill"])
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", False) and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras"])
-    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "on") and claim.read_text() == "{}"
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "on", True) and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras", "off"])
-    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "off") and claim.read_text() == "{}"
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "off", True) and claim.read_text() == "{}"
     ev.main(["--sample"])
-    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto")
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True)
     assert json.loads(claim.read_text())["metrics"] == {"ca<2%": 0.5}
 
 
