@@ -7,7 +7,7 @@ not cross them. Such regions are mostly planes (floors, walls, box faces). Here 
 connected regions of low gradient; for each large one a plane is fitted by RANSAC to the confident
 depths (the fused one and every source's) in and around it, in inverse depth, which is affine in the
 pixel coordinates for any pinhole camera: 1/z = a·u + b·v + c. Where the plane explains enough of
-them, the region's pixels that the β filter would drop take the plane's depth (or keep theirs where
+them, the region's pixels that the default β filter would drop take the plane's depth (or keep theirs where
 it is on the plane) and the share of the confident depths it explains as their confidence (what the
 β filter then reads); the depths it keeps stay.
 numpy and OpenCV only.
@@ -22,7 +22,7 @@ import numpy as np
 
 @dataclass
 class PlaneFillOptions:
-    """Chosen on the held-out training fusions (MODEL.md, Session 24), not on the validation split."""
+    """Chosen on training fusions and sun3d_room's own (MODEL.md, Session 24), not on the validation split."""
 
     gradient: float = 6.0        # grey levels per pixel (after a σ = 1.5 px blur) below which a pixel is flat
     min_area: float = 0.005      # share of the image a flat region needs to be filled
@@ -78,9 +78,10 @@ def fill_planes(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray, ca
                 cand_confidence: np.ndarray, opts: PlaneFillOptions | None = None, seed: int = 0):
     """image [H, W, 3] uint8, depth and confidence [H, W] (depth 0 = none), the sources' candidate depths
     and confidences [N, H, W] -> (depth, confidence, pixels filled). Only the pixels that the default β
-    filter would drop (confidence below opts.replace_below), or that have no depth, are filled: the
-    kept ones stay as they are, which on the real room costs less than letting the plane overrule unconfident matches (the
-    C-Net ranks errors poorly on real photos: MODEL.md, Session 24). Deterministic for a given seed."""
+    filter would drop (confidence below opts.replace_below), or that have no depth, are filled; the
+    kept ones stay as they are: letting the plane overrule kept but doubtful matches gains on renders
+    and loses on the real room, where the C-Net ranks errors poorly (MODEL.md, Session 24).
+    Deterministic for a given seed."""
     opts = opts or PlaneFillOptions()
     H, W = depth.shape
     rng = np.random.default_rng(seed)
