@@ -178,19 +178,19 @@ def reconstruct(scene: Scene, config: DelsConfig,
                 cand_dd.append(res.delta_depth[0])
                 cand_v.append(res.valid[0])
             fo = config.fusion
-            fd, fc = fuse_candidates(torch.stack(cand_d), torch.stack(cand_c), torch.stack(cand_dd),
-                                     torch.stack(cand_v), fo.omega, fo.eta,
+            cd, cc, cv = torch.stack(cand_d), torch.stack(cand_c), torch.stack(cand_v)
+            fd, fc = fuse_candidates(cd, cc, torch.stack(cand_dd), cv, fo.omega, fo.eta,
                                      coherence=fo.coherence_weight if fo.coherent else 0.0,
                                      radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
             if fo.propagate and net.propagation is not None:
                 # the depth only: the net's own confidence is too sure of the depths it spreads into
                 # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
                 fd = propagate(net.propagation_passes(), image_tensor(ref, device), fd[None], fc[None],
-                               torch.stack(cand_d)[None], torch.stack(cand_v)[None], torch.stack(cand_c)[None])[0][0]
+                               cd[None], cv[None], cc[None])[0][0]
             if fo.plane_fill:
-                cd = torch.where(torch.stack(cand_v), torch.stack(cand_d), torch.zeros_like(fd))
                 pd, pc, _ = fill_planes(ref.image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
-                                        cd.float().cpu().numpy(), torch.stack(cand_c).float().cpu().numpy())
+                                        torch.where(cv, cd, torch.zeros_like(cd)).float().cpu().numpy(),
+                                        cc.float().cpu().numpy())
                 fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()
