@@ -40,10 +40,17 @@ def fusion_path(out_dir: str, i: int, split: str = "train") -> str:
     return os.path.join(out_dir, f"{'fusion' if split == 'train' else 'val'}_{scene_seed(i, split):08d}.npz")
 
 
+def raw_fusion():
+    """The per-view fusion the cache holds: the raw fused map (beta 0), without the propagation, which
+    learns from it, and without the plane fill, which runs after the propagation."""
+    from dels_blender.core.config import FusionOptions
+    return FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False)
+
+
 def cache_scene(i: int, net, out_dir: str, width: int = 640, height: int = 480, sources: int = 4,
                 device: str = "cpu", split: str = "train") -> str:
     """Render scene i of the split, run the pipeline on it and write its fusion; -> the file's path."""
-    from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
+    from dels_blender.core.config import DelsConfig, SearchOptions
     from dels_blender.core.pipeline import reconstruct
     from training.evaluate import synth_as_scene
     from training.synth import make_scene
@@ -51,7 +58,7 @@ def cache_scene(i: int, net, out_dir: str, width: int = 640, height: int = 480, 
     sc = make_scene(seed, num_views=sources + 1, width=width, height=height)
     scene = synth_as_scene(sc, width, height)
     cfg = DelsConfig(num_sources=sources, max_size=0, device=device, refs=[scene.names()[0]], search=SearchOptions(),
-                     fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False), refine_cameras="off")
+                     fusion=raw_fusion(), refine_cameras="off")
     vr = reconstruct(scene, cfg, keep_candidates=True, model=net).views[0]
     r = sc.views[0]
     return write_fusion(fusion_path(out_dir, i, split), vr, r.depth, r.sky, seed)
@@ -71,13 +78,13 @@ def write_fusion(path: str, vr, gt: np.ndarray, sky, seed: int) -> str:
 
 def cache_folder(root: str, net, out_dir: str, refine_cameras: str = "off", device: str = "cpu") -> list[str]:
     """Cache the fusions of a scene folder with ground truth (training.evaluate.load_folder) -> the files' paths."""
-    from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
+    from dels_blender.core.config import DelsConfig, SearchOptions
     from dels_blender.core.pipeline import reconstruct
     from training.evaluate import default_references, gt_at, load_folder
     scene, gts = load_folder(root)
     refs = [r for r in default_references(scene) if r in gts]
     cfg = DelsConfig(num_sources=4, max_size=640, device=device, refs=refs, search=SearchOptions(),
-                     fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False), refine_cameras=refine_cameras)
+                     fusion=raw_fusion(), refine_cameras=refine_cameras)
     views = reconstruct(scene, cfg, keep_candidates=True, model=net).views
     return [write_fusion(os.path.join(out_dir, f"scene_{i:02d}.npz"), vr, gt_at(gts[vr.name], vr.depth.shape), None, i)
             for i, vr in enumerate(views)]
