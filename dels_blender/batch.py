@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--no-subpartition] [--no-refiner] [--no-propagation] [--no-plane-fill] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--no-subpartition] [--no-refiner] [--no-second-search] [--no-propagation] [--no-plane-fill] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
         [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
@@ -44,6 +44,9 @@ def _parser():
                    help="report the last partition's centre (the paper's estimate) instead of refining inside it")
     p.add_argument("--no-refiner", action="store_true",
                    help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
+    p.add_argument("--no-second-search", action="store_true",
+                   help="search each source once, from the constant initial depth, instead of searching it again "
+                        "from the first depth map and keeping each pixel's more confident estimate (about half the time)")
     p.add_argument("--no-propagation", action="store_true",
                    help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
     p.add_argument("--no-plane-fill", action="store_true",
@@ -139,6 +142,8 @@ def run(argv) -> None:
         s.subpartition = False
     if args.no_refiner:
         s.refiner = False
+    if args.no_second_search:
+        s.second_search = False
     if args.no_propagation:
         s.propagation = False
     if args.paper_fusion:

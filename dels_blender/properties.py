@@ -31,6 +31,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Learned Refiner", default=True,
         description="Let the weights' sub-pixel refiner move each depth once more after the search "
                     "(where the weights have one); off: the search's own estimate")
+    second_search: BoolProperty(
+        name="Second Search", default=True,
+        description="Search each source again, started at each pixel from the first depth map, and keep each "
+                    "pixel's more confident estimate (about twice the search time); off: one search from a constant depth")
     propagation: BoolProperty(
         name="Learned Propagation", default=True,
         description="Let the weights' propagation net correct each view's fused depth from its neighbourhood "
@@ -96,7 +100,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             threads=prefs.threads if prefs is not None else 0,
             refine_cameras=self.refine_cameras.lower(),
             search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
-                                 subpartition=self.subpartition, refiner=self.refiner),
+                                 subpartition=self.subpartition, refiner=self.refiner,
+                                 second_search=self.second_search),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
                                  coherent=self.coherent_fusion, propagate=self.propagation,
                                  plane_fill=self.plane_fill),

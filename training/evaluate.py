@@ -339,6 +339,8 @@ def main(argv=None):
                     help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
     ap.add_argument("--no-plane-fill", action="store_true",
                     help="leave textureless regions as the search and propagation left them (no plane fill)")
+    ap.add_argument("--no-second-search", action="store_true",
+                    help="one search per source from the constant initial depth (no second search from the first depth map)")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,
@@ -351,7 +353,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
     search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition,
-                           refiner=not args.no_refiner)
+                           refiner=not args.no_refiner, second_search=not args.no_second_search)
     model = load_weights(args.weights, "cpu")
     fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion,
                            propagate=not args.no_propagation, plane_fill=not args.no_plane_fill)

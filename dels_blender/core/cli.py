@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="report the last partition's centre (the paper's estimate) instead of refining inside it")
     r.add_argument("--no-refiner", action="store_true",
                    help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
+    r.add_argument("--no-second-search", action="store_true",
+                   help="search each source once, from the constant initial depth, instead of searching it again "
+                        "from the first depth map and keeping each pixel's more confident estimate (about half the time)")
     r.add_argument("--no-propagation", action="store_true",
                    help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
     r.add_argument("--no-plane-fill", action="store_true",
@@ -89,7 +92,8 @@ def run_reconstruct(args) -> int:
                      refs=[s.strip() for s in args.refs.split(",") if s.strip()] if args.refs else None,
                      threads=args.threads, refine_cameras=args.refine_cameras,
                      search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations],
-                                         subpartition=not args.no_subpartition, refiner=not args.no_refiner),
+                                         subpartition=not args.no_subpartition, refiner=not args.no_refiner,
+                                         second_search=not args.no_second_search),
                      fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
                                           coherent=not args.paper_fusion, propagate=not args.no_propagation,
                                           plane_fill=not args.no_plane_fill))

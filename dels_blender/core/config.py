@@ -19,6 +19,11 @@ class SearchOptions:
     # then the weights' sub-pixel refiner, where the file has one (architecture v4), moves it once
     # more by up to ±3 px at 0.25 px steps (models/refiner.py)
     refiner: bool = True
+    # our addition: after the first round (search, fusion, propagation, plane fill) each source is searched
+    # again, started per pixel at that round's depth map instead of the constant initial depth, and each
+    # pixel keeps the more confident of its two estimates; then the fusion and the rest run again. About
+    # doubles the search's time (MODEL.md, Session 25)
+    second_search: bool = True
 
 
 ITERATION_PRESETS = {

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
 import torch
+import torch.nn.functional as F
 
 from .config import SearchOptions
 from .geometry import EpipolarLines, epipolar_lines, relative_pose, scale_intrinsics
@@ -42,14 +43,18 @@ class ViewFeatures:
 def level_lines(K_ref: torch.Tensor, K_src: torch.Tensor, cam_ref: torch.Tensor, cam_src: torch.Tensor,
                 size_ref: tuple[int, int], depth0: torch.Tensor,
                 levels: Sequence[int] = LEVELS) -> list[Optional[EpipolarLines]]:
-    """Epipolar lines at each level j (K scaled by 2^-j). K [B,3,3], cam_* [B,4,4], depth0 [B]."""
+    """Epipolar lines at each level j (K scaled by 2^-j). K [B,3,3], cam_* [B,4,4], depth0 [B] (a constant
+    start per view, DELS's) or [B, H, W] at full resolution (a start per pixel, taken nearest at each level)."""
     H, W = size_ref
     rel = relative_pose(cam_ref.double(), cam_src.double())
     out: list[Optional[EpipolarLines]] = [None, None, None]
     for j in levels:
         s = 0.5 ** j
+        d0 = depth0
+        if depth0.dim() == 3 and j:
+            d0 = F.interpolate(depth0[:, None].double(), size=(H >> j, W >> j), mode="nearest")[:, 0]
         out[j] = epipolar_lines(scale_intrinsics(K_ref.double(), s), scale_intrinsics(K_src.double(), s),
-                                rel, H >> j, W >> j, depth0)
+                                rel, H >> j, W >> j, d0)
     return out
 
 

@@ -71,6 +71,26 @@ def _views_used(scene: Scene, refs: list[str], num_sources: int) -> Scene:
     return Scene([v for v in scene.views if v.name in keep], pairs)
 
 
+def fuse_view(net: DelsNet, ref: View, fo, device, cd: torch.Tensor, cc: torch.Tensor, cdd: torch.Tensor,
+              cv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One reference's candidates [N, H, W] -> its depth and confidence [H, W] before the β filter: the
+    per-view fusion, then the propagation and the plane fill where `fo` (FusionOptions) has them."""
+    fd, fc = fuse_candidates(cd, cc, cdd, cv, fo.omega, fo.eta,
+                             coherence=fo.coherence_weight if fo.coherent else 0.0,
+                             radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
+    if fo.propagate and net.propagation is not None:
+        # the depth only: the net's own confidence is too sure of the depths it spreads into
+        # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
+        fd = propagate(net.propagation_passes(), image_tensor(ref, device), fd[None], fc[None],
+                       cd[None], cv[None], cc[None])[0][0]
+    if fo.plane_fill:
+        pd, pc, _ = fill_planes(ref.image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
+                                torch.where(cv, cd, torch.zeros_like(cd)).float().cpu().numpy(),
+                                cc.float().cpu().numpy())
+        fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
+    return fd, fc
+
+
 def reconstruct(scene: Scene, config: DelsConfig,
                 progress: Optional[Callable[[float, str], None]] = None,
                 cancel: Optional[Callable[[], bool]] = None,
@@ -138,7 +158,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
     for n in needed:
         prepared[n] = prepare_view(scene.view(n), config.max_size)
 
-    iters_per_pair = sum(opts.iterations[j] for j in LEVELS)
+    iters_per_pair = sum(opts.iterations[j] for j in LEVELS) * (2 if opts.second_search else 1)
     total = sum(len(ss) for _, ss, _ in plan) * iters_per_pair
     done = [0]
 
@@ -164,34 +184,34 @@ def reconstruct(scene: Scene, config: DelsConfig,
                     feats[n] = ViewFeatures.compute(net, image_tensor(prepared[n], device), refiner=opts.refiner)
             Kr = torch.as_tensor(ref.K, dtype=torch.float64, device=device)[None]
             Tr = torch.as_tensor(ref.cam_from_world, dtype=torch.float64, device=device)[None]
-            cand_d, cand_c, cand_dd, cand_v = [], [], [], []
-            for si, s in enumerate(srcs):
-                msg[0] = f"view {vi + 1}/{len(plan)} {r}: source {si + 1}/{len(srcs)}"
-                src = prepared[s]
-                Ks = torch.as_tensor(src.K, dtype=torch.float64, device=device)[None]
-                Ts = torch.as_tensor(src.cam_from_world, dtype=torch.float64, device=device)[None]
-                lines = level_lines(Kr, Ks, Tr, Ts, (H, W), torch.tensor([d0], dtype=torch.float64, device=device))
-                res, conf = estimate_depth(net, feats[r], feats[s], lines, opts, cancel=cancel,
-                                           on_iteration=on_iteration)
-                cand_d.append(res.depth[0])
-                cand_c.append(conf[0])
-                cand_dd.append(res.delta_depth[0])
-                cand_v.append(res.valid[0])
-            fo = config.fusion
-            cd, cc, cv = torch.stack(cand_d), torch.stack(cand_c), torch.stack(cand_v)
-            fd, fc = fuse_candidates(cd, cc, torch.stack(cand_dd), cv, fo.omega, fo.eta,
-                                     coherence=fo.coherence_weight if fo.coherent else 0.0,
-                                     radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
-            if fo.propagate and net.propagation is not None:
-                # the depth only: the net's own confidence is too sure of the depths it spreads into
-                # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
-                fd = propagate(net.propagation_passes(), image_tensor(ref, device), fd[None], fc[None],
-                               cd[None], cv[None], cc[None])[0][0]
-            if fo.plane_fill:
-                pd, pc, _ = fill_planes(ref.image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
-                                        torch.where(cv, cd, torch.zeros_like(cd)).float().cpu().numpy(),
-                                        cc.float().cpu().numpy())
-                fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
+
+            def search_sources(start: torch.Tensor):
+                """Each source's search from start ([1] constant or [1, H, W] per pixel) -> the candidates'
+                depths, confidences, ΔD and valid masks, [N, H, W] each."""
+                out = []
+                for si, s in enumerate(srcs):
+                    msg[0] = f"view {vi + 1}/{len(plan)} {r}: source {si + 1}/{len(srcs)}"
+                    src = prepared[s]
+                    Ks = torch.as_tensor(src.K, dtype=torch.float64, device=device)[None]
+                    Ts = torch.as_tensor(src.cam_from_world, dtype=torch.float64, device=device)[None]
+                    lines = level_lines(Kr, Ks, Tr, Ts, (H, W), start)
+                    res, conf = estimate_depth(net, feats[r], feats[s], lines, opts, cancel=cancel,
+                                               on_iteration=on_iteration)
+                    out.append((res.depth[0], conf[0], res.delta_depth[0], res.valid[0]))
+                return tuple(torch.stack(x) for x in zip(*out))
+
+            start = torch.tensor([d0], dtype=torch.float64, device=device)
+            cands = search_sources(start)
+            fd, fc = fuse_view(net, ref, config.fusion, device, *cands)
+            if opts.second_search:
+                # the first round's depth map (before the β filter, so no run's β changes it) as each
+                # pixel's start; each source's pixel keeps the more confident of its two estimates
+                start = torch.where(fd > 0, fd.double(), start.view(1, 1))[None]
+                again = search_sources(start)
+                pick = again[1] > cands[1]
+                cands = tuple(torch.where(pick, b, a) for a, b in zip(cands, again))
+                fd, fc = fuse_view(net, ref, config.fusion, device, *cands)
+            cand_d, cand_c, cand_dd, _ = cands
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()
             confm = fc.float().cpu().numpy()

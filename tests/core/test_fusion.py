@@ -126,8 +126,10 @@ def test_pipeline_propagates_each_fused_view_where_the_weights_have_the_net():
     net = DelsNet(ModelConfig(propagation_width=8)).eval()
     with torch.no_grad():   # an identity-initialised head would hide whether it ran
         net.propagation.head.weight.normal_(0, 0.05)
+    # one search: a second one would start from the propagated map in one run and the fused one in the other
     base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
-                      search=SearchOptions(iterations=(1, 1, 2)), fusion=FusionOptions(beta=0.0, fuse_all=False))
+                      search=SearchOptions(iterations=(1, 1, 2), second_search=False),
+                      fusion=FusionOptions(beta=0.0, fuse_all=False))
     off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, propagate=False)),
                       model=net, keep_candidates=True).views[0]
     on = reconstruct(scene, base, model=net).views[0]
