@@ -52,13 +52,10 @@ def raw_fused(vr, fo=None) -> tuple[np.ndarray, np.ndarray]:
     """A kept-candidates ViewResult's per-view fusion of its final candidates, before the propagation and the
     plane fill -> (depth, confidence) [H, W]: what the propagation net reads in the pipeline."""
     import torch
-    from dels_blender.core.fusion import fuse_candidates
-    fo = fo or raw_fusion()
+    from dels_blender.core.fusion import fuse_with_options
     t = lambda k: torch.as_tensor(np.stack([c[k] for c in vr.candidates]))  # noqa: E731
-    cd = t("depth")
-    fd, fc = fuse_candidates(cd, t("confidence"), t("delta_depth"), cd > 0, fo.omega, fo.eta,
-                             coherence=fo.coherence_weight if fo.coherent else 0.0,
-                             radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
+    cd = t("depth")  # 0 where a source's search found no match (SearchResult.valid)
+    fd, fc = fuse_with_options(cd, t("confidence"), t("delta_depth"), cd > 0, fo or raw_fusion())
     return fd.numpy(), fc.numpy()
 
 

@@ -70,6 +70,14 @@ def fuse_candidates(depth: torch.Tensor, conf: torch.Tensor, delta_depth: torch.
     return torch.where(has, fused_d, torch.zeros_like(fused_d)), torch.where(has, fused_c, torch.zeros_like(fused_c))
 
 
+def fuse_with_options(depth: torch.Tensor, conf: torch.Tensor, delta_depth: torch.Tensor, valid: torch.Tensor,
+                      fo: FusionOptions):
+    """fuse_candidates under a job's FusionOptions (the coherent rule or the paper's) -> depth, confidence [H, W]."""
+    return fuse_candidates(depth, conf, delta_depth, valid, fo.omega, fo.eta,
+                           coherence=fo.coherence_weight if fo.coherent else 0.0,
+                           radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
+
+
 def normals_from_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Camera-frame unit normals [3, H, W] from a depth map [H, W], facing the camera."""
     P = backproject(depth[None], K[None])[0]  # [3, H, W]

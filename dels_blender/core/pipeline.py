@@ -13,7 +13,7 @@ from .camera_refinement import AUTO_OFF_PX, refine_cameras
 from .config import REFINE_MODES, DelsConfig
 from .errors import DelsError
 from .estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
-from .fusion import fuse_candidates, fuse_views, view_points
+from .fusion import fuse_views, fuse_with_options, view_points
 from .initial_depth import initial_depth
 from .io.images import prepare_view
 from .models import DelsNet
@@ -75,9 +75,7 @@ def fuse_view(net: DelsNet, ref: View, fo, device, cd: torch.Tensor, cc: torch.T
               cv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """One reference's candidates [N, H, W] -> its depth and confidence [H, W] before the β filter: the
     per-view fusion, then the propagation and the plane fill where `fo` (FusionOptions) has them."""
-    fd, fc = fuse_candidates(cd, cc, cdd, cv, fo.omega, fo.eta,
-                             coherence=fo.coherence_weight if fo.coherent else 0.0,
-                             radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
+    fd, fc = fuse_with_options(cd, cc, cdd, cv, fo)
     if fo.propagate and net.propagation is not None:
         # the depth only: the net's own confidence is too sure of the depths it spreads into
         # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's

@@ -91,6 +91,7 @@ def test_pipeline_fuses_each_view_by_its_fusion_options(tmp_path):
     from dels_blender.core.models import DelsNet
     from dels_blender.core.pipeline import reconstruct
     from training.evaluate import validation_scenes
+    from training.fusion_cache import raw_fused
     scene, gts = next(validation_scenes(1, 96, 72))
     torch.manual_seed(0)
     net = DelsNet().eval()
@@ -106,6 +107,8 @@ def test_pipeline_fuses_each_view_by_its_fusion_options(tmp_path):
                                coherence=fo.coherence_weight if coherent else 0.0,
                                radius=fo.coherence_radius, tol=fo.coherence_tol, step=fo.coherence_step)
         assert np.allclose(vr.depth, D.numpy()) and np.allclose(vr.confidence, C.numpy())
+        # the propagation net's cached data (training.fusion_cache) is this same fusion of the kept candidates
+        assert all(np.allclose(x, y) for x, y in zip(raw_fused(vr, fo), (D.numpy(), C.numpy())))
         fused[coherent] = vr.depth
     assert FusionOptions().coherent
     assert not np.array_equal(fused[True], fused[False])    # the two rules differ on random weights
