@@ -71,15 +71,16 @@ def _views_used(scene: Scene, refs: list[str], num_sources: int) -> Scene:
     return Scene([v for v in scene.views if v.name in keep], pairs)
 
 
-def fuse_view(net: DelsNet, ref: View, fo, device, cd: torch.Tensor, cc: torch.Tensor, cdd: torch.Tensor,
+def fuse_view(net: DelsNet, ref: View, fo, cd: torch.Tensor, cc: torch.Tensor, cdd: torch.Tensor,
               cv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """One reference's candidates [N, H, W] -> its depth and confidence [H, W] before the β filter: the
-    per-view fusion, then the propagation and the plane fill where `fo` (FusionOptions) has them."""
+    """One reference's candidates [N, H, W] -> its depth and confidence [H, W] before the β filter, on the
+    candidates' device: the per-view fusion, then the propagation and the plane fill where `fo`
+    (FusionOptions) has them."""
     fd, fc = fuse_with_options(cd, cc, cdd, cv, fo)
     if fo.propagate and net.propagation is not None:
         # the depth only: the net's own confidence is too sure of the depths it spreads into
         # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
-        fd = propagate(net.propagation_passes(), image_tensor(ref, device), fd[None], fc[None],
+        fd = propagate(net.propagation_passes(), image_tensor(ref, cd.device), fd[None], fc[None],
                        cd[None], cv[None], cc[None])[0][0]
     if fo.plane_fill:
         pd, pc, _ = fill_planes(ref.image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
@@ -200,7 +201,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
 
             start = torch.tensor([d0], dtype=torch.float64, device=device)
             cands = search_sources(start)
-            fd, fc = fuse_view(net, ref, config.fusion, device, *cands)
+            fd, fc = fuse_view(net, ref, config.fusion, *cands)
             if opts.second_search:
                 # the first round's depth map (before the β filter, so no run's β changes it) as each
                 # pixel's start; each source's pixel keeps the more confident of its two estimates
@@ -208,7 +209,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
                 again = search_sources(start)
                 pick = again[1] > cands[1]
                 cands = tuple(torch.where(pick, b, a) for a, b in zip(cands, again))
-                fd, fc = fuse_view(net, ref, config.fusion, device, *cands)
+                fd, fc = fuse_view(net, ref, config.fusion, *cands)
             cand_d, cand_c, cand_dd, _ = cands
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
             depth = fd.float().cpu().numpy()
