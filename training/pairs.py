@@ -2,6 +2,7 @@
 level and the mask of pixels whose true point is visible in the source."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -77,8 +78,47 @@ def match_depth(depth_ref: np.ndarray, K_ref: np.ndarray, T_ref: np.ndarray, K_s
     return np.where(ok, d, 0.0).reshape(H, W).astype(np.float32)
 
 
+def pixel_start(depth: np.ndarray, d0: float, rng: np.random.Generator) -> np.ndarray:
+    """[H, W] per-pixel start for the second search, made like the first round's depth map from the
+    true (or matched) depth: smeared across depth edges (the propagation spreads depths), off by a
+    smooth error of up to a few per cent and a jitter under one, wrong in a few patches (a wrong match
+    that the propagation spread: a constant depth, or the right shape at a wrong depth) and missing in
+    others, where the pipeline starts at the constant d0, as it does where the truth is 0 (sky)."""
+    h, w = depth.shape
+    known = depth > 0
+    log_d0 = np.float32(np.log(d0))
+    logd = np.where(known, np.log(np.where(known, depth, 1.0)), log_d0).astype(np.float32)
+    lo, hi = (float(logd[known].min()), float(logd[known].max())) if known.any() else (log_d0, log_d0)
+    sigma = rng.uniform(0.0, 3.0)
+    if sigma > 0.3:
+        logd = cv2.GaussianBlur(logd, (0, 0), sigma)
+    coarse = rng.normal(size=(max(h // 32, 2), max(w // 32, 2))).astype(np.float32) * rng.uniform(0.0, 0.05)
+    logd += cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    logd += rng.normal(size=(h, w)).astype(np.float32) * np.float32(rng.uniform(0.0, 0.005))
+    logd[~known] = log_d0
+    yy, xx = np.mgrid[0:h, 0:w]
+    for _ in range(int(rng.integers(0, 8))):
+        cy, cx = rng.uniform(0, h), rng.uniform(0, w)
+        ry, rx = rng.uniform(0.03, 0.25) * h, rng.uniform(0.03, 0.25) * w
+        blob = ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 < 1
+        kind = rng.uniform()
+        if kind < 0.4:
+            logd[blob] = log_d0
+        elif kind < 0.7:
+            logd[blob] = rng.uniform(lo - 0.3, hi + 0.3)
+        else:
+            logd[blob] += np.float32(rng.uniform(-0.3, 0.3))
+    return np.exp(logd).astype(np.float64)
+
+
 def make_batch(samples: list[dict], device) -> dict:
-    """Stack pairs (dicts of numpy arrays) into tensors on device."""
+    """Stack pairs (dicts of numpy arrays) into tensors on device. A batch with per-pixel starts
+    gives its constant ones as maps of their value (the same lines: level_lines)."""
+    starts = [np.asarray(s["depth0"], np.float64) for s in samples]
+    if any(d.ndim == 2 for d in starts):
+        size = next(d.shape for d in starts if d.ndim == 2)
+        samples = [dict(s, depth0=np.broadcast_to(d, size)) for s, d in zip(samples, starts)]
+
     def t(key, dtype=torch.float32):
         return torch.as_tensor(np.stack([s[key] for s in samples]), dtype=dtype, device=device)
     return dict(
@@ -129,8 +169,10 @@ def perturb_camera(cam_from_world: np.ndarray, K: np.ndarray, max_px: float, rng
 
 
 def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
-                crop: tuple[int, int] | None = None, pose_noise_px: float = 0.0) -> dict:
-    """A random (reference, source) pair of one scene and a random constant initial depth.
+                crop: tuple[int, int] | None = None, pose_noise_px: float = 0.0,
+                per_pixel_start: bool = False) -> dict:
+    """A random (reference, source) pair of one scene and a random constant initial depth (with
+    per_pixel_start, a per-pixel one made from it and the labels by `pixel_start`).
 
     views: sequence with .image [H,W,3] uint8, .depth [H,W], .K, .cam_from_world.
     crop: (h, w) of a random window of the reference; the source stays whole, so the window is
@@ -162,6 +204,7 @@ def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
         T_src = perturb_camera(vs.cam_from_world, vs.K, pose_noise_px, rng)
         depth = match_depth(depth, K, vr.cam_from_world, vs.K, vs.cam_from_world, T_src)
         vis = vis & (depth > 0)
+    start = pixel_start(depth, d0, rng) if per_pixel_start else d0
     return dict(ref_image=np.ascontiguousarray(image), src_image=vs.image, K_ref=K, K_src=vs.K,
                 T_ref=vr.cam_from_world, T_src=T_src, depth=np.ascontiguousarray(depth, np.float32),
-                visible=vis, depth0=d0)
+                visible=vis, depth0=start)

@@ -13,7 +13,11 @@ beside ER-Net from stage 3 on (its input is detached, so it cannot affect ER-Net
 the end (`--cnet-only`), as the paper trains it after ER-Net. The sub-pixel refiner (our addition,
 architecture v4) is trained last and alone (`--refiner-only`, `--grow-refiner WIDTH` adds it to a file
 without one): the frozen search at the paper's inference iterations, then an L1 loss between the
-refiner's offset and the true match along the line.
+refiner's offset and the true match along the line. The second search (pipeline, SearchOptions.second_search)
+starts each pixel at the first round's depth map, which the first search's nets never saw:
+`--second-search-only` trains nets of its own (architecture v8, grown as copies of the first search's)
+on pairs whose start is such a map (pairs.pixel_start), with the shipped recipe's loss, crops, camera
+noise and iterations, everything else frozen.
 
 The defaults are the recipe of the shipped run (since session 8), so `--minutes N` alone continues
 it unchanged: the references are 160x128 windows of scenes rendered at 1, 1, 2 and 4 times that
@@ -87,10 +91,12 @@ class ScenePool:
     are not step-for-step reproducible."""
 
     def __init__(self, size: int, seed0: int, width: int, height: int, views: int,
-                 render_scales: tuple[int, ...] = (1,), pose_noise_px: float = 0.0, workers: int = 0):
+                 render_scales: tuple[int, ...] = (1,), pose_noise_px: float = 0.0, workers: int = 0,
+                 per_pixel_start: bool = False):
         self.size, self.width, self.height, self.views = size, width, height, views
         self.render_scales = tuple(render_scales)
         self.pose_noise_px = pose_noise_px
+        self.per_pixel_start = per_pixel_start
         self.next_seed = seed0
         self.executor, self.pending = None, []
         if workers > 0:
@@ -141,7 +147,8 @@ class ScenePool:
         first = self.scenes[int(rng.integers(len(self.scenes)))]
         same = [sc for sc in self.scenes if sc.views[0].image.shape == first.views[0].image.shape]
         return [sample_pair(same[int(rng.integers(len(same)))].views, rng, crop=(self.height, self.width),
-                            pose_noise_px=self.pose_noise_px) for _ in range(n)]
+                            pose_noise_px=self.pose_noise_px, per_pixel_start=self.per_pixel_start)
+                for _ in range(n)]
 
 
 def er_loss(records, lines, gt_levels, visible_levels, k: int):
@@ -179,16 +186,18 @@ def batch_features(net: DelsNet, batch: dict, refiner: bool = True) -> tuple[Vie
     return ViewFeatures.compute(net, batch["ref"], refiner), ViewFeatures.compute(net, batch["src"], refiner)
 
 
-def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er: bool, train_c: bool):
-    """One optimisation step's losses (not yet backpropagated) and metrics."""
+def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er: bool, train_c: bool,
+               again: bool = False):
+    """One optimisation step's losses (not yet backpropagated) and metrics. again=True: the second
+    search's own ER-Nets and C-Net (DelsNet.search_nets) on the frozen FPN's features."""
     B, _, H, W = batch["ref"].shape
-    with torch.set_grad_enabled(train_er):
+    with torch.set_grad_enabled(train_er and not again):
         ref, src = batch_features(net, batch)
     lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W), batch["depth0"], levels)
     gt = level_depths(batch["depth"])
     vis = visible_at_levels(batch["visible"])
     with torch.set_grad_enabled(train_er):
-        res, conf = estimate_depth(net, ref, src, lines, opts, levels=levels, record=train_er)
+        res, conf = estimate_depth(net, ref, src, lines, opts, levels=levels, record=train_er, again=again)
     out = {}
     loss = torch.zeros((), device=batch["ref"].device)
     if train_er:
@@ -203,7 +212,7 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
     err = (res.E - E_gt).abs()
     if j == 0 and train_c:
         c_gt = (err < GAMMA).float()
-        conf_t = net.cnet(res.entropy.detach().unsqueeze(1))[:, 0]
+        conf_t = net.search_nets(again)[1](res.entropy.detach().unsqueeze(1))[:, 0]
         l_c = (F.binary_cross_entropy(conf_t.clamp(1e-6, 1 - 1e-6), c_gt, reduction="none") * m).sum() / m.sum().clamp_min(1)
         loss = loss + l_c
         out["c_loss"] = float(l_c.detach())
@@ -247,12 +256,14 @@ def refiner_step(net: DelsNet, batch: dict):
 
 
 def er_parameter_names(net: DelsNet) -> list[str]:
-    """The parameters opt_er optimises, in its order (everything but the C-Net, the refiner and the propagation net)."""
-    return [n for n, _ in net.named_parameters() if not n.startswith(("cnet.", "refiner.", "propagation."))]
+    """The parameters opt_er optimises, in its order (everything but the C-Net, the refiner, the
+    propagation net and the second search's own nets)."""
+    return [n for n, _ in net.named_parameters()
+            if not n.startswith(("cnet.", "refiner.", "propagation.", "propagation_next.", "ernets_again.", "cnet_again."))]
 
 
-def _grown(net: DelsNet, part: str, version: int, **cfg_changes) -> DelsNet:
-    """The same network with a new part (its parameters named `part`...) added by cfg_changes; every
+def _grown(net: DelsNet, part: str | tuple[str, ...], version: int, **cfg_changes) -> DelsNet:
+    """The same network with a new part (its parameters named `part`..., or any of several) added by cfg_changes; every
     other tensor keeps its value. `version` is the first architecture version that knows the part, so
     older code refuses such a file with a clear message."""
     from dataclasses import replace
@@ -276,6 +287,16 @@ def grow_refiner(net: DelsNet, width: int) -> DelsNet:
     (`--refiner-only`) before such a file is used."""
     torch.manual_seed(0)
     return _grown(net, "refiner.", 4, refiner_width=width)
+
+
+def grow_second_search(net: DelsNet) -> DelsNet:
+    """The same network with ER-Nets and a C-Net of the second search's own (architecture v8), copies
+    of the first search's, so the grown file computes what `net` did until they are trained
+    (`--second-search-only`)."""
+    grown = _grown(net, ("ernets_again.", "cnet_again."), 8, second_search_nets=True)
+    grown.ernets_again.load_state_dict(net.ernets.state_dict())
+    grown.cnet_again.load_state_dict(net.cnet.state_dict())
+    return grown
 
 
 def grow_propagation(net: DelsNet, width: int) -> DelsNet:
@@ -395,8 +416,9 @@ def remap_adam_state(saved: dict, old_names: list[str], new_names: list[str]) ->
 
 
 def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_path: str = STATE,
-                 grow_detail_width: int = 0, grow_refiner_width: int = 0):
-    """-> net, opt_er, opt_c, opt_r (None without a refiner), state."""
+                 grow_detail_width: int = 0, grow_refiner_width: int = 0, grow_second: bool = False):
+    """-> net, opt_er, opt_c, opt_r (None without a refiner), opt_a (the second search's own nets';
+    None without them), state."""
     if not fresh and os.path.isfile(weights):
         net = load_weights(weights, device)
     else:
@@ -409,11 +431,17 @@ def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_p
     if grow_refiner_width and net.refiner is None:
         net = grow_refiner(net, grow_refiner_width)
         print(f"grew a sub-pixel refiner of width {grow_refiner_width} (architecture v{net.cfg.version})")
+    if grow_second and net.ernets_again is None:
+        net = grow_second_search(net)
+        print(f"grew the second search's own ER-Nets and C-Net (architecture v{net.cfg.version})")
     er_names = set(er_parameter_names(net))
     opt_er = torch.optim.Adam([p for n, p in net.named_parameters() if n in er_names], lr=lr)
     opt_c = torch.optim.Adam(net.cnet.parameters(), lr=lr)
     opt_r = torch.optim.Adam(net.refiner.parameters(), lr=lr) if net.refiner is not None else None
-    state = {"step": 0, "cnet_step": 0, "refiner_step": 0, "seconds": 0.0, "samples": 0, "next_seed": 0}
+    opt_a = (torch.optim.Adam([*net.ernets_again.parameters(), *net.cnet_again.parameters()], lr=lr)
+             if net.ernets_again is not None else None)
+    state = {"step": 0, "cnet_step": 0, "refiner_step": 0, "second_search_step": 0, "seconds": 0.0, "samples": 0,
+             "next_seed": 0}
     if not fresh and os.path.isfile(state_path):
         st = torch.load(state_path, map_location=device, weights_only=True)
         new_names = er_parameter_names(net)
@@ -425,19 +453,23 @@ def load_or_init(fresh: bool, device, lr: float, weights: str = BUNDLED, state_p
             print(f"optimiser state not reused ({e}); Adam restarts, step counter kept")
         if opt_r is not None and "opt_r" in st:
             opt_r.load_state_dict(st["opt_r"])
+        if opt_a is not None and "opt_a" in st:
+            opt_a.load_state_dict(st["opt_a"])
         state.update({k: st[k] for k in state if k in st})
-        for g in opt_er.param_groups + opt_c.param_groups + (opt_r.param_groups if opt_r else []):
-            g["lr"] = lr
-    return net, opt_er, opt_c, opt_r, state
+        for opt in (opt_er, opt_c, opt_r, opt_a):
+            for g in (opt.param_groups if opt is not None else []):
+                g["lr"] = lr
+    return net, opt_er, opt_c, opt_r, opt_a, state
 
 
-def save_all(net, opt_er, opt_c, state, info: dict, weights: str = BUNDLED, state_path: str = STATE, opt_r=None):
+def save_all(net, opt_er, opt_c, state, info: dict, weights: str = BUNDLED, state_path: str = STATE, opt_r=None,
+             opt_a=None):
     os.makedirs(os.path.dirname(os.path.abspath(state_path)), exist_ok=True)
     if os.path.isfile(weights):  # the propagation net's record (train_propagation) stays with its tensors
         info = {**{k: v for k, v in weights_info(weights).items() if k.startswith("propagation")}, **info}
     save_weights(net, weights, info)
     tmp = state_path + ".tmp"
-    extra = {"opt_r": opt_r.state_dict()} if opt_r is not None else {}
+    extra = {name: opt.state_dict() for name, opt in (("opt_r", opt_r), ("opt_a", opt_a)) if opt is not None}
     torch.save({"opt_er": opt_er.state_dict(), "opt_c": opt_c.state_dict(), **extra, **state}, tmp)
     os.replace(tmp, state_path)
 
@@ -473,6 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--refiner-only", action="store_true",
                     help="freeze the search's networks, train the sub-pixel refiner alone on the estimates of the "
                          "paper's inference iterations (2,2,4; --iterations does not apply)")
+    ap.add_argument("--second-search-only", action="store_true",
+                    help="freeze all else, train the second search's own ER-Nets and C-Net on per-pixel starts "
+                         "(pairs.pixel_start); grown as copies of the first search's where the file has none")
     ap.add_argument("--grow-refiner", type=int, default=0, metavar="WIDTH",
                     help="add the sub-pixel refiner (architecture v4) to weights that lack it")
     ap.add_argument("--save-every", type=int, default=100)
@@ -497,23 +532,28 @@ def main(argv=None):
                           ("cpu" if args.device == "auto" else args.device))
     if args.threads:
         torch.set_num_threads(args.threads)
-    net, opt_er, opt_c, opt_r, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state,
-                                                    args.grow_detail, args.grow_refiner)
+    net, opt_er, opt_c, opt_r, opt_a, state = load_or_init(args.fresh, device, args.lr, args.weights, args.state,
+                                                           args.grow_detail, args.grow_refiner, args.second_search_only)
     if args.refiner_only and opt_r is None:
         print("--refiner-only needs weights with a refiner: add one with --grow-refiner WIDTH", file=sys.stderr)
         return 2
     # --cnet-only / --refiner-only: the ER-Net frozen means its BatchNorm statistics too (train mode
     # would move the FPN's running statistics, so the shipped features would change)
-    frozen_er = args.cnet_only or args.refiner_only
+    second = args.second_search_only
+    frozen_er = args.cnet_only or args.refiner_only or second
     net.train(not frozen_er)
-    net.cnet.train(not args.refiner_only)
+    net.cnet.train(not (args.refiner_only or second))
     if net.refiner is not None:
         net.refiner.train(args.refiner_only)
+    if second:
+        net.ernets_again.train()
+        net.cnet_again.train()
     opts = SearchOptions(iterations=args.iterations)
     rng = np.random.default_rng(state["step"] * 7919 + 17)
     scales = tuple(int(x) for x in args.render_scales.split(","))
     pool = ScenePool(args.pool, seed0=state["next_seed"], width=args.width, height=args.height, views=args.views,
-                     render_scales=scales, pose_noise_px=args.pose_noise, workers=args.workers)
+                     render_scales=scales, pose_noise_px=args.pose_noise, workers=args.workers,
+                     per_pixel_start=second)
     os.makedirs(os.path.dirname(os.path.abspath(args.log)), exist_ok=True)
     t_start = time.time()
     done = 0
@@ -533,16 +573,19 @@ def main(argv=None):
             step = state["step"]
             levels = stage_levels(step) if not frozen_er else LEVELS
             train_er = not frozen_er
-            train_c = levels[-1] == 0 and not args.refiner_only
+            train_c = levels[-1] == 0 and not (args.refiner_only or second)
             batch = make_batch(pool.pairs(args.batch, rng), device)
             if args.refiner_only:
                 loss, m = refiner_step(net, batch)
+            elif second:
+                loss, m = train_step(net, batch, opts, LEVELS, True, True, again=True)
             else:
                 loss, m = train_step(net, batch, opts, levels, train_er, train_c)
             opt_er.zero_grad(set_to_none=True)
             opt_c.zero_grad(set_to_none=True)
-            if opt_r is not None:
-                opt_r.zero_grad(set_to_none=True)
+            for opt in (opt_r, opt_a):
+                if opt is not None:
+                    opt.zero_grad(set_to_none=True)
             if loss.requires_grad:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -552,6 +595,8 @@ def main(argv=None):
                     opt_c.step()
                 if args.refiner_only:
                     opt_r.step()
+                if second:
+                    opt_a.step()
             if done % args.refresh_every == 0:
                 pool.refresh(args.refresh_scenes, rng)
             state["next_seed"] = pool.next_seed
@@ -561,12 +606,14 @@ def main(argv=None):
                 state["cnet_step"] += 1
             if args.refiner_only:
                 state["refiner_step"] += 1
+            if second:
+                state["second_search_step"] += 1
             state["samples"] += args.batch
             dt = time.time() - t0
             state["seconds"] += dt
             done += 1
             m.update(step=state["step"], cnet_step=state["cnet_step"], refiner_step=state["refiner_step"],
-                     levels=list(levels), sec=round(dt, 2))
+                     second_search_step=state["second_search_step"], levels=list(levels), sec=round(dt, 2))
             hist.append(m)
             if done % 10 == 0:
                 keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%", "r_loss", "near", "epi<q_before",
@@ -574,22 +621,23 @@ def main(argv=None):
                 avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
                        if any(k in h for h in hist[-10:])}
                 line = dict(step=state["step"], cnet_step=state["cnet_step"], refiner_step=state["refiner_step"],
-                            levels=list(levels),
+                            second_search_step=state["second_search_step"], levels=list(levels),
                             sec_per_step=round(float(np.mean([h["sec"] for h in hist[-10:]])), 2),
                             hours=round(state["seconds"] / 3600, 3), **avg)
                 print(json.dumps(line), flush=True)
                 with open(args.log, "a") as f:
                     f.write(json.dumps(line) + "\n")
             if done % args.save_every == 0:
-                save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state, opt_r)
+                save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state, opt_r, opt_a)
             if args.snapshot_every and done % args.snapshot_every == 0:
                 os.makedirs(args.snapshots, exist_ok=True)
                 # a refiner-only run keeps the ER-Net's step: its snapshots are told apart by the refiner's
-                name = f"step{state['step']}" + (f"_refiner{state['refiner_step']}" if args.refiner_only else "")
+                name = (f"step{state['step']}" + (f"_refiner{state['refiner_step']}" if args.refiner_only else "")
+                        + (f"_second{state['second_search_step']}" if second else ""))
                 snapshot = os.path.join(args.snapshots, name + ".safetensors")
                 save_weights(net, snapshot, _info(state, device))
     pool.close()
-    save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state, opt_r)
+    save_all(net, opt_er, opt_c, state, _info(state, device), args.weights, args.state, opt_r, opt_a)
     print(f"saved step {state['step']} ({state['seconds'] / 3600:.2f} h of training in all)")
 
 
@@ -627,7 +675,7 @@ class _StopRequest:
 
 def _info(state: dict, device) -> dict:
     return {"er_steps": state["step"], "cnet_steps": state["cnet_step"], "refiner_steps": state["refiner_step"],
-            "samples": state["samples"],
+            "second_search_steps": state["second_search_step"], "samples": state["samples"],
             "train_hours": round(state["seconds"] / 3600, 3), "device_last": str(device),
             "data": "training.synth (procedural scenes)"}
 

@@ -58,11 +58,12 @@ def level_lines(K_ref: torch.Tensor, K_src: torch.Tensor, cam_ref: torch.Tensor,
     return out
 
 
-def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures):
+def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, again: bool = False):
+    ernets = net.search_nets(again)[0]
     ctx: dict[int, torch.Tensor] = {}  # reference context per level, constant over iterations
 
     def classify(level: int, L: EpipolarLines, E: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-        ernet = net.ernets[level]
+        ernet = ernets[level]
         if level not in ctx:
             ctx[level] = ernet.context(ref.pyr[level])
         center = L.residual_to_point(E)
@@ -70,9 +71,10 @@ def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures):
     return classify
 
 
-def confidence(net: DelsNet, result: SearchResult) -> torch.Tensor:
-    """C-Net on the search's entropy map -> [B, H, W]."""
-    return net.cnet(result.entropy.unsqueeze(1))[:, 0]
+def confidence(net: DelsNet, result: SearchResult, again: bool = False) -> torch.Tensor:
+    """C-Net (the second search's own with again=True, where the file has one) on the search's
+    entropy map -> [B, H, W]."""
+    return net.search_nets(again)[1](result.entropy.unsqueeze(1))[:, 0]
 
 
 def refiner_offset(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, L0: EpipolarLines,
@@ -93,10 +95,11 @@ def refine(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, L0: EpipolarLines
 def estimate_depth(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, lines: Sequence[EpipolarLines],
                    opts: SearchOptions, levels: Sequence[int] = LEVELS, record: bool = False,
                    cancel: Optional[Callable[[], bool]] = None,
-                   on_iteration: Optional[Callable[[int, int], None]] = None):
-    """-> (SearchResult, confidence [B, H, W])."""
-    res = dels_search(network_classifier(net, ref, src), lines, opts, levels=levels, record=record,
+                   on_iteration: Optional[Callable[[int, int], None]] = None, again: bool = False):
+    """-> (SearchResult, confidence [B, H, W]). again=True: the search from a per-pixel start, with
+    the second search's own ER-Nets and C-Net where the file has them (DelsNet.search_nets)."""
+    res = dels_search(network_classifier(net, ref, src, again), lines, opts, levels=levels, record=record,
                       cancel=cancel, on_iteration=on_iteration)
     if opts.refiner and net.refiner is not None and levels[-1] == 0:
         res = refine(net, ref, src, lines[0], res)
-    return res, confidence(net, res)
+    return res, confidence(net, res, again)

@@ -184,9 +184,10 @@ def reconstruct(scene: Scene, config: DelsConfig,
             Kr = torch.as_tensor(ref.K, dtype=torch.float64, device=device)[None]
             Tr = torch.as_tensor(ref.cam_from_world, dtype=torch.float64, device=device)[None]
 
-            def search_sources(start: torch.Tensor):
-                """Each source's search from start ([1] constant or [1, H, W] per pixel) -> the candidates'
-                depths, confidences, ΔD and valid masks, [N, H, W] each."""
+            def search_sources(start: torch.Tensor, again: bool = False):
+                """Each source's search from start ([1] constant or [1, H, W] per pixel; again=True: the
+                second search, with its own nets where the file has them) -> the candidates' depths,
+                confidences, ΔD and valid masks, [N, H, W] each."""
                 out = []
                 for si, s in enumerate(srcs):
                     msg[0] = f"view {vi + 1}/{len(plan)} {r}: source {si + 1}/{len(srcs)}"
@@ -195,7 +196,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
                     Ts = torch.as_tensor(src.cam_from_world, dtype=torch.float64, device=device)[None]
                     lines = level_lines(Kr, Ks, Tr, Ts, (H, W), start)
                     res, conf = estimate_depth(net, feats[r], feats[s], lines, opts, cancel=cancel,
-                                               on_iteration=on_iteration)
+                                               on_iteration=on_iteration, again=again)
                     out.append((res.depth[0], conf[0], res.delta_depth[0], res.valid[0]))
                 return tuple(torch.stack(x) for x in zip(*out))
 
@@ -206,7 +207,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
                 # the first round's depth map (before the β filter, so no run's β changes it) as each
                 # pixel's start; each source's pixel keeps the more confident of its two estimates
                 start = torch.where(fd > 0, fd.double(), start.view(1, 1))[None]
-                again = search_sources(start)
+                again = search_sources(start, again=True)
                 pick = again[1] > cands[1]
                 cands = tuple(torch.where(pick, b, a) for a, b in zip(cands, again))
                 fd, fc = fuse_view(net, ref, config.fusion, *cands)

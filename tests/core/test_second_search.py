@@ -65,3 +65,40 @@ def test_the_second_search_starts_at_the_first_depth_map_and_keeps_the_more_conf
         # a pixel that took the second estimate took all of it: its depth and ΔD with its confidence
         assert not np.array_equal(b["depth"][moved], a["depth"][moved])
     assert changed > 0
+
+
+def test_the_second_search_uses_its_own_nets_where_the_file_has_them():
+    """Architecture v8: DelsNet.search_nets(again=True) are the second search's ER-Nets and C-Net;
+    grown as copies they compute what the first search's do, and once changed only the second
+    search changes (the first round stays the shipped one)."""
+    from dels_blender.core.estimate import ViewFeatures, estimate_depth
+    from dels_blender.core.models import DelsNet
+    from training.train import grow_second_search
+    torch.manual_seed(0)
+    net = DelsNet().eval()
+    assert net.search_nets(True) == (net.ernets, net.cnet)   # a file without them: the first's
+    grown = grow_second_search(net).eval()
+    assert grown.cfg.second_search_nets and grown.cfg.version == 8
+    assert grown.search_nets(True) == (grown.ernets_again, grown.cnet_again)
+    K, Tr, Ts, (H, W) = _pair()
+    torch.manual_seed(1)
+    ref_img, src_img = torch.rand(1, 3, H, W), torch.rand(1, 3, H, W)
+    opts = SearchOptions(iterations=(1, 1, 2))
+    start = torch.full((1, H, W), 5.0, dtype=torch.float64)
+
+    def run(model, again):
+        with torch.no_grad():
+            ref, src = ViewFeatures.compute(model, ref_img), ViewFeatures.compute(model, src_img)
+            res, conf = estimate_depth(model, ref, src, level_lines(K, K, Tr, Ts, (H, W), start), opts, again=again)
+        return res.depth, conf
+    base = run(net, False)
+    for again in (False, True):
+        d, c = run(grown, again)
+        assert torch.equal(d, base[0]) and torch.equal(c, base[1])
+    with torch.no_grad():
+        for p in [*grown.ernets_again.parameters(), *grown.cnet_again.parameters()]:
+            p.add_(0.05 * torch.randn_like(p))
+    d, c = run(grown, False)
+    assert torch.equal(d, base[0]) and torch.equal(c, base[1])
+    d, c = run(grown, True)
+    assert not torch.equal(d, base[0]) and not torch.equal(c, base[1])

@@ -163,3 +163,31 @@ def test_turn_camera_moves_the_image_by_the_asked_pixels(scene):
     shift = pix(T) - pix(v.cam_from_world)
     assert abs(np.hypot(*shift) - 5.0) < 0.01 and abs(shift[1]) < 1e-6
     assert np.allclose(-T[:3, :3].T @ T[:3, 3], centre)
+
+
+def test_a_per_pixel_start_is_a_first_round_like_map_of_the_labels(scene):
+    """pairs.pixel_start: the labels where known, with smooth errors, wrong patches and holes; the
+    constant start where the truth is 0; seeded; and make_batch stacks it beside constant starts."""
+    import torch
+    from training.pairs import make_batch, pixel_start
+    rng = np.random.default_rng(2)
+    shares = []
+    for _ in range(12):
+        p = sample_pair(scene.views, rng, crop=(48, 64), pose_noise_px=2, per_pixel_start=True)
+        d, s = p["depth"], p["depth0"]
+        assert s.shape == d.shape and s.dtype == np.float64 and np.isfinite(s).all() and (s > 0).all()
+        known = d > 0
+        shares.append(float((np.abs(s - d)[known] < 0.02 * d[known]).mean()))
+    # mostly right, never all right, as a first round's map
+    assert 0.3 < np.mean(shares) < 0.9 and min(shares) < 0.95
+    depth = scene.views[0].depth.copy()
+    depth[:10] = 0
+    a = pixel_start(depth, 3.0, np.random.default_rng(7))
+    assert np.array_equal(a, pixel_start(depth, 3.0, np.random.default_rng(7)))
+    # where the truth is 0 the start is the constant one (unless a wrong patch covers it)
+    assert np.median(a[:10]) == pytest.approx(3.0)
+    q = sample_pair(scene.views, np.random.default_rng(0), crop=(48, 64))
+    batch = make_batch([p, q], "cpu")
+    assert batch["depth0"].shape == (2, 48, 64) and batch["depth0"].dtype == torch.float64
+    assert torch.equal(batch["depth0"][1], torch.full((48, 64), q["depth0"], dtype=torch.float64))
+    assert make_batch([q, q], "cpu")["depth0"].shape == (2,)

@@ -188,3 +188,34 @@ def test_refiner_only_grows_and_trains_the_refiner_alone(tmp_path, capsys):
     train.main(["--steps", "1"] + common)
     d = load_weights(w).state_dict()
     assert all(torch.equal(c[k], d[k]) for k in c if k.startswith("refiner."))
+
+
+def test_second_search_only_grows_and_trains_the_second_search_s_nets_alone(tmp_path):
+    """--second-search-only adds the second search's own ER-Nets and C-Net (architecture v8) as copies
+    of the first's, trains them on per-pixel starts and nothing else, and resumes their optimiser."""
+    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
+    common = ["--batch", "2", "--width", "64", "--height", "48", "--views", "2", "--pool", "2",
+              "--render-scales", "1", "--weights", w, "--state", st, "--log", log]
+    train.main(["--fresh", "--steps", "1"] + common)
+    a = load_weights(w).state_dict()
+    train.main(["--second-search-only", "--steps", "2"] + common)
+    net = load_weights(w)
+    assert net.cfg.second_search_nets and net.cfg.version == 8
+    b = net.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a), "a frozen part moved"
+    moved = [k for k in b if k.startswith(("ernets_again.", "cnet_again."))
+             and not torch.equal(b[k], a[k.replace("ernets_again.", "ernets.").replace("cnet_again.", "cnet.")])]
+    assert any(k.startswith("ernets_again.") for k in moved) and any(k.startswith("cnet_again.") for k in moved)
+    info = weights_info(w)
+    assert info["second_search_steps"] == 2 and info["er_steps"] == 1
+    s = torch.load(st, weights_only=True)
+    assert "opt_a" in s and s["second_search_step"] == 2
+    train.main(["--second-search-only", "--steps", "10"] + common)   # resumed: one log line
+    last = json.loads(open(log).read().splitlines()[-1])
+    assert last["second_search_step"] == 12 and "er_loss" in last and "c_loss" in last
+    # training the ER-Net afterwards leaves them alone and keeps their count
+    c = load_weights(w).state_dict()
+    train.main(["--steps", "1"] + common)
+    d = load_weights(w).state_dict()
+    assert all(torch.equal(c[k], d[k]) for k in c if k.startswith(("ernets_again.", "cnet_again.")))
+    assert weights_info(w)["second_search_steps"] == 12
