@@ -96,10 +96,14 @@ def estimate_depth(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, lines: Se
                    opts: SearchOptions, levels: Sequence[int] = LEVELS, record: bool = False,
                    cancel: Optional[Callable[[], bool]] = None,
                    on_iteration: Optional[Callable[[int, int], None]] = None, again: bool = False):
-    """-> (SearchResult, confidence [B, H, W]). again=True: the search from a per-pixel start, with
-    the second search's own ER-Nets and C-Net where the file has them (DelsNet.search_nets)."""
+    """-> (SearchResult, confidence [B, H, W]). again=True: the second search, from a per-pixel start,
+    with the second search's own ER-Nets and C-Net where the file has them (DelsNet.search_nets); those
+    are trained with partitions centred on the estimate (search.dels_search's `centred`, so that a right
+    start can stay), and so run with them. Without them the second search is the first's nets on the
+    paper's partitions, as measured in Session 25 (centring alone moved the split by -0.1 within 2 %)."""
+    centred = again and net.ernets_again is not None
     res = dels_search(network_classifier(net, ref, src, again), lines, opts, levels=levels, record=record,
-                      cancel=cancel, on_iteration=on_iteration)
+                      cancel=cancel, on_iteration=on_iteration, centred=centred)
     if opts.refiner and net.refiner is not None and levels[-1] == 0:
         res = refine(net, ref, src, lines[0], res)
     return res, confidence(net, res, again)

@@ -98,8 +98,14 @@ def _up(x: torch.Tensor, size) -> torch.Tensor:
 def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: SearchOptions,
                 levels: Sequence[int] = (2, 1, 0), record: bool = False,
                 cancel: Optional[Callable[[], bool]] = None,
-                on_iteration: Optional[Callable[[int, int], None]] = None) -> SearchResult:
-    """Run DELS. lines[j] are the epipolar lines at level j (index 0 = full resolution)."""
+                on_iteration: Optional[Callable[[int, int], None]] = None, centred: bool = False) -> SearchResult:
+    """Run DELS. lines[j] are the epipolar lines at level j (index 0 = full resolution).
+
+    centred=True: each iteration partitions the line around the estimate moved by half a partition,
+    so the estimate is the centre of an inner partition rather than a border between two: choosing
+    that partition keeps it where it is. For a search that starts at a good per-pixel estimate (the
+    second search); from the paper's border-centred partitions a perfect start is lost, since every
+    following choice lies on a border too."""
     k = opts.k
     max_entropy = math.log(k)
     E = delta = None
@@ -131,6 +137,8 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
         for i in range(n_it):
             if cancel is not None and cancel():
                 raise Cancelled()
+            if centred:
+                E = torch.where(active, L.clamp_residual(E + 0.5 * delta), E)
             logits = classify(j, L, E, delta)
             with torch.no_grad():
                 lg = logits.detach().float()

@@ -137,3 +137,24 @@ def test_subpartition_refinement_lands_inside_the_last_partition():
     # the centre is off by a quarter of the final 1-px partition on average
     assert errs[False] == pytest.approx(0.25, abs=0.05)
     assert errs[True] < 0.5 * errs[False], errs
+
+
+def test_a_centred_search_keeps_a_right_start_where_the_paper_s_partitions_move_it():
+    """centred=True (the second search): the estimate is an inner partition's centre, so the oracle's
+    answer from the true depth keeps it exactly; the paper's partitions have the estimate on a border
+    and move it by a quarter of the last partition. From a constant start both converge."""
+    Ks, gts, rel = plane_setup(5.0, 35.0, 0.2)
+    lines = [epipolar_lines(Ks[j], Ks[j], rel, H >> j, W >> j, gts[j].double().clamp_min(0.1)) for j in range(3)]
+    L0, gt = lines[0], gts[0]
+    E_gt = L0.depth_to_residual(gt)
+    m = (gt > 0) & L0.valid & (L0.residual_to_point(E_gt)[:, 0] > 0) & (L0.residual_to_point(E_gt)[:, 0] < W)
+    opts = SearchOptions(subpartition=False)
+    kept = dels_search(oracle_classifier(gts, opts.k), lines, opts, centred=True)
+    moved = dels_search(oracle_classifier(gts, opts.k), lines, opts)
+    # the coarser levels' nearest starts are the truth of their own pixels, so level 0 starts exact
+    assert (kept.E - E_gt).abs()[m].max() < 1e-3
+    assert (moved.E - E_gt).abs()[m].min() > 0.1
+    const = [epipolar_lines(Ks[j], Ks[j], rel, H >> j, W >> j, torch.tensor([50.0])) for j in range(3)]
+    far = dels_search(oracle_classifier(gts, opts.k), const, opts, centred=True)
+    E_c = const[0].depth_to_residual(gt)
+    assert (far.E - E_c).abs()[m].max() <= opts.eps[0] + 1e-3

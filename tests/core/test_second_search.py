@@ -92,13 +92,46 @@ def test_the_second_search_uses_its_own_nets_where_the_file_has_them():
             res, conf = estimate_depth(model, ref, src, level_lines(K, K, Tr, Ts, (H, W), start), opts, again=again)
         return res.depth, conf
     base = run(net, False)
-    for again in (False, True):
-        d, c = run(grown, again)
-        assert torch.equal(d, base[0]) and torch.equal(c, base[1])
+    assert all(torch.equal(a, b) for a, b in zip(run(net, True), base))   # no nets of its own: the first search
+    assert all(torch.equal(a, b) for a, b in zip(run(grown, False), base))
+    # grown as copies, the second search is the first's nets on centred partitions (they train on those)
+    centred = run(grown, True)
+    from dels_blender.core.estimate import network_classifier
+    from dels_blender.core.search import dels_search
+    with torch.no_grad():
+        ref, src = ViewFeatures.compute(net, ref_img), ViewFeatures.compute(net, src_img)
+        expect = dels_search(network_classifier(net, ref, src), level_lines(K, K, Tr, Ts, (H, W), start), opts,
+                             centred=True)
+    assert torch.equal(centred[0], expect.depth) and not torch.equal(centred[0], base[0])
     with torch.no_grad():
         for p in [*grown.ernets_again.parameters(), *grown.cnet_again.parameters()]:
             p.add_(0.05 * torch.randn_like(p))
     d, c = run(grown, False)
     assert torch.equal(d, base[0]) and torch.equal(c, base[1])
     d, c = run(grown, True)
-    assert not torch.equal(d, base[0]) and not torch.equal(c, base[1])
+    assert not torch.equal(d, centred[0]) and not torch.equal(c, centred[1])
+
+
+def test_the_pipeline_s_first_round_stays_the_first_search_s_with_nets_of_the_second_s_own():
+    """With the second search's own nets changed, a one-search reconstruction is unchanged and the
+    default one differs; grown as copies, the one-search reconstruction is the ungrown file's."""
+    from dels_blender.core.models import DelsNet
+    from training.evaluate import validation_scenes
+    from training.train import grow_second_search
+    scene, gts = next(validation_scenes(1, 96, 72))
+    torch.manual_seed(0)
+    net = DelsNet().eval()
+    grown = grow_second_search(net).eval()
+    two = DelsConfig(num_sources=2, max_size=0, device="cpu", refs=list(gts), threads=1, refine_cameras="off",
+                     search=SearchOptions(iterations=(1, 1, 2)),
+                     fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False))
+    one = dataclasses.replace(two, search=dataclasses.replace(two.search, second_search=False))
+    depth = lambda model, cfg: pipeline.reconstruct(scene, cfg, model=model).views[0].depth  # noqa: E731
+    base = depth(net, one)
+    assert np.array_equal(depth(grown, one), base)
+    copied = depth(grown, two)
+    with torch.no_grad():
+        for p in grown.ernets_again.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    assert np.array_equal(depth(grown, one), base)
+    assert not np.array_equal(depth(grown, two), copied)
