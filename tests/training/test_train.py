@@ -9,6 +9,13 @@ from dels_blender.core.weights_io import load_weights, weights_info
 from training import train
 
 
+def _tiny_run(tmp_path):
+    """Paths and the common options of a tiny training run (2 pairs of 64x48 views per step)."""
+    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
+    return w, st, log, ["--batch", "2", "--width", "64", "--height", "48", "--views", "2", "--pool", "2",
+                        "--render-scales", "1", "--weights", w, "--state", st, "--log", log]
+
+
 def test_train_resume(tmp_path):
     w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
     # two scenes: one at the training size, one rendered at twice it (cropped reference, whole source)
@@ -108,9 +115,7 @@ def test_iterations_reach_the_training_search(tmp_path, monkeypatch):
 
 def test_cnet_only_leaves_the_er_net_untouched(tmp_path):
     """--cnet-only changes the C-Net and nothing else, BatchNorm running statistics included."""
-    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
-    common = ["--batch", "2", "--width", "64", "--height", "48", "--views", "2", "--pool", "2",
-              "--render-scales", "1", "--weights", w, "--state", st, "--log", log]
+    w, st, log, common = _tiny_run(tmp_path)
     train.main(["--fresh", "--steps", "1"] + common)
     a = load_weights(w).state_dict()
     train.main(["--cnet-only", "--steps", "3"] + common)
@@ -164,9 +169,7 @@ def test_the_defaults_are_the_model_cards_resume_recipe():
 def test_refiner_only_grows_and_trains_the_refiner_alone(tmp_path, capsys):
     """--grow-refiner adds the sub-pixel refiner (architecture v4) and --refiner-only trains it and
     nothing else, BatchNorm running statistics included; its optimiser state resumes."""
-    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
-    common = ["--batch", "2", "--width", "64", "--height", "48", "--views", "2", "--pool", "2",
-              "--render-scales", "1", "--weights", w, "--state", st, "--log", log]
+    w, st, log, common = _tiny_run(tmp_path)
     train.main(["--fresh", "--steps", "1"] + common)
     assert train.main(["--refiner-only", "--steps", "1"] + common) == 2      # no refiner to train
     assert "--grow-refiner" in capsys.readouterr().err
@@ -193,9 +196,7 @@ def test_refiner_only_grows_and_trains_the_refiner_alone(tmp_path, capsys):
 def test_second_search_only_grows_and_trains_the_second_search_s_nets_alone(tmp_path):
     """--second-search-only adds the second search's own ER-Nets and C-Net (architecture v8) as copies
     of the first's, trains them on per-pixel starts and nothing else, and resumes their optimiser."""
-    w, st, log = str(tmp_path / "w.safetensors"), str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
-    common = ["--batch", "2", "--width", "64", "--height", "48", "--views", "2", "--pool", "2",
-              "--render-scales", "1", "--weights", w, "--state", st, "--log", log]
+    w, st, log, common = _tiny_run(tmp_path)
     train.main(["--fresh", "--steps", "1"] + common)
     a = load_weights(w).state_dict()
     train.main(["--second-search-only", "--steps", "2"] + common)
