@@ -104,8 +104,9 @@ def dels_search(classify: Classifier, lines: Sequence[EpipolarLines], opts: Sear
     centred=True: each iteration partitions the line around the estimate moved by half a partition,
     so the estimate is the centre of an inner partition rather than a border between two: choosing
     that partition keeps it where it is. For a search that starts at a good per-pixel estimate (the
-    second search); from the paper's border-centred partitions a perfect start is lost, since every
-    following choice lies on a border too."""
+    second search): on the paper's partitions a right start lies on the border of the two middle ones,
+    and so does the truth after every following choice, the classifier's hardest case (from the truth
+    itself the shipped nets end within 2 % at 32 % of the pixels, centred at 44 %: MODEL.md, Session 26)."""
     k = opts.k
     max_entropy = math.log(k)
     E = delta = None
