@@ -334,10 +334,9 @@ def extend_propagation(net: DelsNet, dilations: tuple[int, ...] | None = None, c
     `candidates` of the sources' depths (once chosen, their number stays), and/or planar options in
     every step. The old steps keep their head rows, the new inputs start with zero weights, the new
     steps and choice with their gates near 0 and the planar options with a low weight, so the
-    extended file's depths are nearly the old ones until trained."""
+    extended file's depths are nearly the old ones until trained. Every pass of a file of several
+    (v7) is extended alike, since its passes share one configuration."""
     from dataclasses import replace
-    if net.cfg.propagation_passes > 1:  # every pass has the same steps: extend before adding passes
-        raise ValueError("cannot extend a propagation net of several passes; extend it before adding passes")
     old, c0, p0 = tuple(net.cfg.propagation_dilations), net.cfg.propagation_candidates, net.cfg.propagation_planar
     dilations = old if dilations is None else tuple(int(d) for d in dilations)
     c1 = c0 if candidates is None else int(candidates)
@@ -349,16 +348,18 @@ def extend_propagation(net: DelsNet, dilations: tuple[int, ...] | None = None, c
     _step_positions(old, dilations)  # refuse a sequence that does not hold the old one before building anything
     grown = DelsNet(replace(net.cfg, version=max(net.cfg.version, 6), propagation_dilations=dilations,
                             propagation_candidates=c1, propagation_planar=p1)).to(next(net.parameters()).device)
+    prefixes = ["propagation."] + [f"propagation_next.{i}." for i in range(len(net.propagation_next))]
     sd = net.state_dict()
-    old_t = {k: sd.pop("propagation." + k) for k in GROWN_PARAMETERS}
+    old_t = [{k: sd.pop(pre + k) for k in GROWN_PARAMETERS} for pre in prefixes]
     missing, unexpected = grown.load_state_dict(sd, strict=False)
-    if unexpected or sorted(missing) != sorted("propagation." + k for k in GROWN_PARAMETERS):
+    if unexpected or sorted(missing) != sorted(pre + k for pre in prefixes for k in GROWN_PARAMETERS):
         raise ValueError(f"cannot grow: unexpected {unexpected[:3]}, missing {missing[:3]}")
     new = grown.state_dict()
     with torch.no_grad():  # the fresh head is zero with the gates' (planar logits') bias at GATE_INIT (PLANAR_INIT); the old rows move over
-        fresh = {k: new["propagation." + k] for k in GROWN_PARAMETERS}
-        for key, t in carry_grown(net.propagation, grown.propagation, old_t, fresh).items():
-            new["propagation." + key].copy_(t)
+        for pre, was, before, after in zip(prefixes, old_t, net.propagation_passes(), grown.propagation_passes()):
+            fresh = {k: new[pre + k] for k in GROWN_PARAMETERS}
+            for key, t in carry_grown(before, after, was, fresh).items():
+                new[pre + key].copy_(t)
     return grown
 
 

@@ -156,7 +156,8 @@ def main(argv=None):
         net = grow_propagation(net, args.grow)
         print(f"grew a propagation net of width {args.grow} (architecture v{net.cfg.version})")
     dil = tuple(int(d) for d in args.dilations.split(",")) if args.dilations else net.cfg.propagation_dilations
-    old_propagation = net.propagation
+    # the pass the state's Adam moments were saved for: the last one, as it was before any extension
+    old_propagation = net.propagation_passes()[-1]
     cands = net.cfg.propagation_candidates if args.candidates is None else args.candidates
     planar = net.cfg.propagation_planar or args.planar
     if (dil != tuple(net.cfg.propagation_dilations) or cands != net.cfg.propagation_candidates
@@ -170,9 +171,6 @@ def main(argv=None):
     net.eval()
     trained = net.propagation_passes()[-1]
     trained.train()
-    if len(net.propagation_passes()) > 1:
-        # the state holds the moments of the last pass, or of the pass a new one was copied from: same shapes
-        old_propagation = net.propagation_passes()[-2]
     opt = torch.optim.Adam(trained.parameters(), lr=args.lr)
     state = {"propagation_step": 0, "propagation_seconds": 0.0}
     if os.path.isfile(args.state):

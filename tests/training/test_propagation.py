@@ -179,12 +179,17 @@ def test_a_second_propagation_pass_starts_shut_and_trains_alone(tmp_path):
     back = load_weights(w)
     assert back.cfg.propagation_passes == 2 and all(
         torch.equal(a, b) for a, b in zip(back.state_dict().values(), two.state_dict().values()))
-    try:
-        extend_propagation(two, (1, 2, 4, 8, 16, 32, 1))
-    except ValueError as e:
-        assert "several passes" in str(e)
-    else:
-        raise AssertionError("a net of two passes was extended")
+    # every pass of a file of several is extended alike (they share one configuration), each nearly as it was
+    with torch.no_grad():  # the second pass "trained" too, so that losing it would show
+        two.propagation_next[0].head.bias.copy_(torch.randn(two.propagation_next[0].head.bias.shape, generator=g))
+        d2, _ = propagate(two.propagation_passes(), *args)
+    assert ((d2[ok] - d1[ok]).abs() / d1[ok]).max() > 0.02, "the second pass did nothing: a weak test"
+    wide = extend_propagation(two, (1, 2, 4, 8, 16, 32, 1), 2).eval()
+    assert [p.candidates for p in wide.propagation_passes()] == [2, 2]
+    assert all(p.dilations == (1, 2, 4, 8, 16, 32, 1) for p in wide.propagation_passes())
+    with torch.no_grad():
+        d3, _ = propagate(wide.propagation_passes(), *args, torch.rand(1, 3, H, W, generator=g))
+    assert ((d3[ok] - d2[ok]).abs() / d2[ok]).max() < 5e-3
 
 
 def test_the_split_s_cached_fusions_score_a_propagation_net(tmp_path, capsys):
