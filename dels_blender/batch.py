@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--no-subpartition] [--no-refiner] [--no-second-search] [--no-propagation] [--no-plane-fill] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--no-subpartition] [--no-refiner] [--no-second-search] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
         [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
@@ -52,6 +52,9 @@ def _parser():
     p.add_argument("--no-plane-fill", action="store_true",
                    help="leave textureless regions as the search and propagation left them instead of giving the "
                         "depths the β filter would drop there the plane their confident surroundings agree on")
+    p.add_argument("--no-smoothing", action="store_true",
+                   help="leave each depth as the fill left it instead of giving it the plane fitted to its surface's "
+                        "depths around it (which averages the matches' noise)")
     p.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
@@ -150,6 +153,8 @@ def run(argv) -> None:
         s.coherent_fusion = False
     if args.no_plane_fill:
         s.plane_fill = False
+    if args.no_smoothing:
+        s.plane_smoothing = False
     if args.refine_cameras is not None:
         s.refine_cameras = args.refine_cameras.upper()
     prefs = bpy.context.preferences.addons[addon].preferences

@@ -43,6 +43,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Fill Flat Regions", default=True,
         description="Where the confidence filter would drop the depth of a textureless region (a plain wall, "
                     "a floor), give it the plane the region's confident surroundings agree on; off: drop it")
+    plane_smoothing: BoolProperty(
+        name="Smooth Surfaces", default=True,
+        description="Give each depth the plane fitted to the depths around it on the same surface, which averages "
+                    "the matches' noise and keeps edges; off: each depth as the fill left it")
     coherent_fusion: BoolProperty(
         name="Coherent Fusion", default=True,
         description="Of each view's per-source depths prefer those that agree with their neighbourhood; "
@@ -104,7 +108,7 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
                                  second_search=self.second_search),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
                                  coherent=self.coherent_fusion, propagate=self.propagation,
-                                 plane_fill=self.plane_fill),
+                                 plane_fill=self.plane_fill, smooth=self.plane_smoothing),
         )
 
 

@@ -294,17 +294,18 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 
 
 def evaluate_sample(weights=None, model=None, betas=(), search=None, coherent=True,
-                    refine_cameras=None, propagate=True, plane_fill=True) -> dict:
+                    refine_cameras=None, propagate=True, plane_fill=True, smooth=True) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px);
     `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it,
     coherent=False the paper's per-view fusion rule, propagate=False the fusion without the propagation net,
-    plane_fill=False without the plane fill, refine_cameras the camera refinement mode (None: the
+    plane_fill=False without the plane fill, smooth=False without the plane smoothing, refine_cameras the camera refinement mode (None: the
     pipeline's default)."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), search=search or SearchOptions(),
-                     fusion=FusionOptions(fuse_all=False, coherent=coherent, propagate=propagate, plane_fill=plane_fill),
+                     fusion=FusionOptions(fuse_all=False, coherent=coherent, propagate=propagate, plane_fill=plane_fill,
+                                          smooth=smooth),
                      refine_cameras=DelsConfig().refine_cameras if refine_cameras is None else refine_cameras)
     return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
@@ -339,6 +340,8 @@ def main(argv=None):
                     help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
     ap.add_argument("--no-plane-fill", action="store_true",
                     help="leave textureless regions as the search and propagation left them (no plane fill)")
+    ap.add_argument("--no-smoothing", action="store_true",
+                    help="leave each depth as it is (no local plane smoothing after the fill)")
     ap.add_argument("--no-second-search", action="store_true",
                     help="one search per source from the constant initial depth (no second search from the first depth map)")
     ap.add_argument("--paper-fusion", action="store_true",
@@ -356,7 +359,8 @@ def main(argv=None):
                            refiner=not args.no_refiner, second_search=not args.no_second_search)
     model = load_weights(args.weights, "cpu")
     fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion,
-                           propagate=not args.no_propagation, plane_fill=not args.no_plane_fill)
+                           propagate=not args.no_propagation, plane_fill=not args.no_plane_fill,
+                           smooth=not args.no_smoothing)
     report = {}
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
@@ -394,11 +398,11 @@ def main(argv=None):
     if args.sample:
         report["sample"] = evaluate_sample(model=model, betas=betas, search=search, coherent=fusion.coherent,
                                            refine_cameras=args.refine_cameras, propagate=fusion.propagate,
-                                           plane_fill=fusion.plane_fill)
+                                           plane_fill=fusion.plane_fill, smooth=fusion.smooth)
         # the shipped claim is written only for the shipped weights under the default search, fusion
         # and cameras
         if (not args.weights and search == SearchOptions() and fusion.coherent == FusionOptions().coherent
-                and fusion.propagate and fusion.plane_fill and args.refine_cameras == DelsConfig().refine_cameras):
+                and fusion.propagate and fusion.plane_fill and fusion.smooth and args.refine_cameras == DelsConfig().refine_cameras):
             keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
             with open(SAMPLE_METRICS, "w") as f:

@@ -1,4 +1,4 @@
-"""Score a weights file's propagation passes, and the plane fill after them, on cached fusions: the share
+"""Score a weights file's propagation passes, and the plane fill and smoothing after them, on cached fusions: the share
 of ground-truth pixels within 1 / 2 / 5 % before and after, per file and averaged, the way
 training.evaluate counts it (missing depths are failures).
 
@@ -8,7 +8,7 @@ training.evaluate counts it (missing depths are failures).
 
 Minutes instead of the half hour of `training.evaluate --val 8`, since the search and fusion are cached:
 what lets a session compare propagation nets on the split itself. (*) Exactly without the plane fill
-(--no-plane-fill); with it within about 0.1, since the cache holds the confidences in float16 and the
+(--no-plane-fill --no-smoothing); with them within about 0.1, since the cache holds the confidences in float16 and the
 fill's RANSAC then draws some other samples (session 24: 54.41 against 54.5 within 2 %).
 """
 from __future__ import annotations
@@ -24,6 +24,7 @@ import torch
 from dels_blender.core.config import FusionOptions
 from dels_blender.core.models.propagation import propagate
 from dels_blender.core.plane_fill import fill_planes
+from dels_blender.core.plane_smoothing import smooth_planes
 from dels_blender.core.weights_io import BUNDLED, load_weights
 
 from .evaluate import depth_metrics
@@ -33,9 +34,9 @@ KEYS = ("ca<1%", "ca<2%", "ca<5%")
 
 
 def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOptions.beta,
-               plane_fill: bool = FusionOptions.plane_fill) -> dict:
+               plane_fill: bool = FusionOptions.plane_fill, smooth: bool = FusionOptions.smooth) -> dict:
     """Before / after scores of one fusion; `passes` (default: all of the file's) how many passes run,
-    then the plane fill (unless plane_fill is False); depths whose confidence is below beta are dropped,
+    then the plane fill and the plane smoothing (unless plane_fill / smooth is False), as the pipeline's last round; depths whose confidence is below beta are dropped,
     as the pipeline's β filter does (the fused C-Net confidence, or the plane's where it filled)."""
     s = load_fusion(path)
     b = as_batch([s], device)
@@ -48,6 +49,8 @@ def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOp
     depth = depth[0].cpu().numpy()
     if plane_fill:
         depth, conf, _ = fill_planes(s["image"], depth, conf, s["cand_depth"], s["cand_confidence"].astype(np.float32))
+    if smooth:
+        depth = smooth_planes(torch.from_numpy(depth), torch.from_numpy(conf)).numpy()
     after = depth_metrics(np.where(conf >= beta, depth, 0), s["gt"])
     return {"seed": s["seed"], **{f"before_{k}": round(100 * before[k], 2) for k in KEYS},
             **{k: round(100 * after[k], 2) for k in KEYS}}
@@ -60,6 +63,7 @@ def main(argv=None):
     ap.add_argument("--passes", type=int, default=None, help="run only the first N passes")
     ap.add_argument("--beta", type=float, default=FusionOptions.beta, help="the β filter (0: none)")
     ap.add_argument("--no-plane-fill", action="store_true", help="score the propagation alone, without the plane fill")
+    ap.add_argument("--no-smoothing", action="store_true", help="without the plane smoothing after the fill")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
@@ -69,7 +73,8 @@ def main(argv=None):
     if not paths:
         sys.exit(f"error: no fusion files match {args.data}")
     net = load_weights(args.weights, args.device).eval()
-    rows = [score_file(net, p, args.device, args.passes, args.beta, not args.no_plane_fill) for p in paths]
+    rows = [score_file(net, p, args.device, args.passes, args.beta, not args.no_plane_fill,
+                       not args.no_smoothing) for p in paths]
     for r in rows:
         print(json.dumps(r))
     mean = {k: round(float(np.mean([r[k] for r in rows])), 2) for k in rows[0] if k != "seed"}

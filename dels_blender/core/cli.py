@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plane-fill", action="store_true",
                    help="leave textureless regions as the search and propagation left them instead of giving the "
                         "depths the β filter would drop there the plane their confident surroundings agree on")
+    r.add_argument("--no-smoothing", action="store_true",
+                   help="leave each depth as the fill left it instead of giving it the plane fitted to its surface's "
+                        "depths around it (which averages the matches' noise)")
     r.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
@@ -96,7 +99,7 @@ def run_reconstruct(args) -> int:
                                          second_search=not args.no_second_search),
                      fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
                                           coherent=not args.paper_fusion, propagate=not args.no_propagation,
-                                          plane_fill=not args.no_plane_fill))
+                                          plane_fill=not args.no_plane_fill, smooth=not args.no_smoothing))
     progress, close = _progress_bar(args.quiet)
     try:
         result = reconstruct(scene, cfg, progress=progress)

@@ -65,6 +65,9 @@ class FusionOptions:
     # then textureless regions take the plane their confident surroundings agree on (plane_fill.py,
     # our addition: the matcher has nothing to find there and the propagation does not reach across)
     plane_fill: bool = True
+    # then each depth takes the plane fitted to its surface's depths around it (plane_smoothing.py, our addition:
+    # averages the matches' sub-pixel noise, which short baselines turn into several per cent of depth)
+    smooth: bool = True
     beta: float = 0.1             # confidence filter for points
     max_reproj_error: float = 1.0  # px, multi-view consistency
     max_depth_error: float = 0.01  # relative, multi-view consistency

@@ -19,6 +19,7 @@ from .io.images import prepare_view
 from .models import DelsNet
 from .models.propagation import propagate
 from .plane_fill import fill_planes
+from .plane_smoothing import smooth_planes
 from .results import PointCloud, ReconstructionResult, ViewResult
 from .scene import Scene, View
 from .view_selection import select_sources
@@ -74,8 +75,8 @@ def _views_used(scene: Scene, refs: list[str], num_sources: int) -> Scene:
 def fuse_view(net: DelsNet, ref: View, fo, cd: torch.Tensor, cc: torch.Tensor, cdd: torch.Tensor,
               cv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """One reference's candidates [N, H, W] -> its depth and confidence [H, W] before the β filter, on the
-    candidates' device: the per-view fusion, then the propagation and the plane fill where `fo`
-    (FusionOptions) has them."""
+    candidates' device: the per-view fusion, then the propagation, the plane fill and the plane smoothing where
+    `fo` (FusionOptions) has them."""
     fd, fc = fuse_with_options(cd, cc, cdd, cv, fo)
     if fo.propagate and net.propagation is not None:
         # the depth only: the net's own confidence is too sure of the depths it spreads into
@@ -87,6 +88,8 @@ def fuse_view(net: DelsNet, ref: View, fo, cd: torch.Tensor, cc: torch.Tensor, c
                                 torch.where(cv, cd, torch.zeros_like(cd)).float().cpu().numpy(),
                                 cc.float().cpu().numpy())
         fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
+    if fo.smooth:
+        fd = smooth_planes(fd, fc)
     return fd, fc
 
 

@@ -96,7 +96,8 @@ def test_pipeline_fuses_each_view_by_its_fusion_options(tmp_path):
     torch.manual_seed(0)
     net = DelsNet().eval()
     base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
-                      search=SearchOptions(iterations=(1, 1, 2)), fusion=FusionOptions(beta=0.0, fuse_all=False))
+                      search=SearchOptions(iterations=(1, 1, 2)),
+                      fusion=FusionOptions(beta=0.0, fuse_all=False, smooth=False))
     fused = {}
     for coherent in (True, False):
         cfg = dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, coherent=coherent))
@@ -132,7 +133,7 @@ def test_pipeline_propagates_each_fused_view_where_the_weights_have_the_net():
     # one search: a second one would start from the propagated map in one run and the fused one in the other
     base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
                       search=SearchOptions(iterations=(1, 1, 2), second_search=False),
-                      fusion=FusionOptions(beta=0.0, fuse_all=False))
+                      fusion=FusionOptions(beta=0.0, fuse_all=False, smooth=False))
     off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, propagate=False)),
                       model=net, keep_candidates=True).views[0]
     on = reconstruct(scene, base, model=net).views[0]
@@ -144,6 +145,32 @@ def test_pipeline_propagates_each_fused_view_where_the_weights_have_the_net():
     assert np.allclose(on.depth, D[0].numpy(), rtol=1e-5) and np.array_equal(on.confidence, off.confidence)
     assert not np.allclose(C[0].numpy(), off.confidence, atol=1e-3), "the net's confidence differs: a weak test"
     assert not np.allclose(on.depth, off.depth)
+    assert ((on.depth > 0) == (off.depth > 0)).all()
+
+
+def test_pipeline_smooths_each_view_last_where_the_options_say_so():
+    """FusionOptions(smooth=True), the default, gives each view smooth_planes of the depth it has without it, under
+    the same confidence; smooth=False leaves that depth as it is."""
+    import dataclasses
+    from dels_blender.core.config import DelsConfig, SearchOptions
+    from dels_blender.core.models import DelsNet
+    from dels_blender.core.pipeline import reconstruct
+    from dels_blender.core.plane_smoothing import smooth_planes
+    from training.evaluate import validation_scenes
+    assert FusionOptions().smooth
+    scene, gts = next(validation_scenes(1, 96, 72))
+    torch.manual_seed(0)
+    net = DelsNet().eval()
+    # one search: a second one would start from the smoothed map in one run and the rough one in the other
+    base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
+                      search=SearchOptions(iterations=(1, 1, 2), second_search=False),
+                      fusion=FusionOptions(beta=0.0, fuse_all=False))
+    on = reconstruct(scene, base, model=net).views[0]
+    off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, smooth=False)),
+                      model=net).views[0]
+    expect = smooth_planes(torch.from_numpy(off.depth), torch.from_numpy(off.confidence)).numpy()
+    assert np.allclose(on.depth, expect, rtol=1e-5) and np.array_equal(on.confidence, off.confidence)
+    assert not np.allclose(on.depth, off.depth, rtol=1e-3)
     assert ((on.depth > 0) == (off.depth > 0)).all()
 
 

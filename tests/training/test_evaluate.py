@@ -120,7 +120,8 @@ def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):
 
 
 def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
-    """--sample --iterations and --no-second-search reach the search, --paper-fusion and --no-plane-fill the fusion and
+    """--sample --iterations and --no-second-search reach the search, --paper-fusion, --no-plane-fill and --no-smoothing
+    the fusion and
     --refine-cameras the cameras, and only the default search, fusion and cameras may rewrite the shipped claim
     (sample_metrics.json); the scoring itself is replaced here, the plumbing is real."""
     from dels_blender.core.config import ITERATION_PRESETS
@@ -128,8 +129,9 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     seen = []
 
     def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None, propagate=True,
-                    plane_fill=True):
-        seen.append((search.iterations, coherent, refine_cameras, plane_fill) + (() if search.second_search else ("one",)))
+                    plane_fill=True, smooth=True):
+        seen.append((search.iterations, coherent, refine_cameras, plane_fill) + (() if search.second_search else ("one",))
+                    + (() if smooth else ("rough",)))
         assert propagate
         return {"ca<2%": 0.5}
 
@@ -143,6 +145,8 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     assert seen[-1] == (ITERATION_PRESETS["paper"], False, "auto", True) and claim.read_text() == "{}"
     ev.main(["--sample", "--no-plane-fill"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", False) and claim.read_text() == "{}"
+    ev.main(["--sample", "--no-smoothing"])
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "rough") and claim.read_text() == "{}"
     ev.main(["--sample", "--no-second-search"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "one") and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras"])

@@ -215,17 +215,17 @@ def test_the_split_s_cached_fusions_score_a_propagation_net(tmp_path, capsys):
         assert score_propagation.main(["--weights", w, "--data", str(data / "val_*.npz"), "--threads", "1", *extra]) is None
         return json.loads(capsys.readouterr().out.splitlines()[-1])
 
-    none, moved, unfiltered = score("--passes", "0", "--no-plane-fill"), score(), score("--beta", "0")
+    none, moved, unfiltered = score("--passes", "0", "--no-plane-fill", "--no-smoothing"), score(), score("--beta", "0")
     assert none["files"] == 1 and all(none[k] == none[f"before_{k}"] for k in score_propagation.KEYS)
     assert moved["before_ca<2%"] == none["before_ca<2%"] and moved["ca<5%"] != none["ca<5%"]
     assert unfiltered["before_ca<5%"] >= moved["before_ca<5%"] and unfiltered["before_ca<5%"] > 0
 
 
-def test_a_scene_folder_s_fusions_score_the_shipped_propagation_and_plane_fill(tmp_path, capsys):
+def test_a_scene_folder_s_fusions_score_the_shipped_propagation_plane_fill_and_smoothing(tmp_path, capsys):
     """fusion_cache --scene caches a folder with ground truth (the bundled sample) as scene_NN.npz, the raw
     fused maps (no propagation, no plane fill: the cache is what they start from), and score_propagation
     scores the shipped file on them: its propagation and the plane fill each gain within 2 %, and the fill
-    never loses a pixel within 2 % (it fills only what the β filter drops)."""
+    never loses a pixel within 2 % (it fills only what the β filter drops); the plane smoothing after it gains too."""
     from training import score_propagation
     sample = os.path.join(os.path.dirname(__file__), "..", "..", "dels_blender", "samples", "synth_room")
     data = tmp_path / "sample"
@@ -241,7 +241,10 @@ def test_a_scene_folder_s_fusions_score_the_shipped_propagation_and_plane_fill(t
         rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
         return rows[:-1], rows[-1]
 
-    (per_file, propagated), (per_file_filled, filled) = score("--no-plane-fill"), score()
+    (per_file, propagated), (per_file_filled, filled) = score("--no-plane-fill", "--no-smoothing"), score("--no-smoothing")
     assert propagated["ca<2%"] > propagated["before_ca<2%"] + 1
     assert filled["ca<2%"] > propagated["ca<2%"] + 1
     assert all(b["ca<2%"] >= a["ca<2%"] for a, b in zip(per_file, per_file_filled))
+    # and the plane smoothing after the fill (the pipeline's default) gains within 1 % and 2 % on the sample as well
+    _, smoothed = score()
+    assert smoothed["ca<1%"] > filled["ca<1%"] + 1 and smoothed["ca<2%"] > filled["ca<2%"]
