@@ -25,6 +25,9 @@ class PlaneSmoothingOptions:
 
     radius: int = 24             # px: the window is (2·radius+1)² ...
     step: int = 6                # ... sampled every `step` px (9 × 9 samples)
+    at_size: int = 640           # longest image side the two above are for; smaller images scale both down with it (at
+    #                              320 px a 24-px radius loses, 12 px holds), larger ones keep them (at 1280 px 24 and 48 px
+    #                              gain alike)
     tol: float = 0.05            # |log D - log D_pixel| of the depths that share the pixel's surface, first fit
     shrink: float = 0.5          # each further fit takes the depths within tol · shrink of the previous fit's plane
     fits: int = 2
@@ -37,7 +40,8 @@ def smooth_planes(depth: torch.Tensor, confidence: Optional[torch.Tensor] = None
     """depth [H, W] (0 = none) and its confidence [H, W] -> the smoothed depth [H, W]; pixels without a depth keep
     none, and a pixel whose surface has too few samples for a fit keeps its depth."""
     H, W = depth.shape
-    r, dev = int(opts.radius), depth.device
+    scale = min(1.0, max(H, W) / opts.at_size)
+    r, step, dev = max(1, round(opts.radius * scale)), max(1, round(opts.step * scale)), depth.device
     valid = depth > 0
     log_d = torch.where(valid, torch.log(depth.clamp_min(1e-30)).float(), torch.full((H, W), float("nan"), device=dev))
     padded = F.pad(log_d[None, None], (r, r, r, r), value=float("nan"))[0, 0]
@@ -46,7 +50,7 @@ def smooth_planes(depth: torch.Tensor, confidence: Optional[torch.Tensor] = None
     else:
         weight = confidence.float().clamp(0, 1) ** opts.confidence_power + 1e-3
     padded_w = F.pad(weight[None, None], (r, r, r, r))[0, 0]
-    offsets = [(dy, dx) for dy in range(-r, r + 1, opts.step) for dx in range(-r, r + 1, opts.step)]
+    offsets = [(dy, dx) for dy in range(-r, r + 1, step) for dx in range(-r, r + 1, step)]
     centre = log_d.clone()
     # the previous fit's plane relative to its centre value, 1 + sx·x + sy·y (the first fit: the pixel's own depth,
     # flat): samples are on the surface where they lie within tol of it, so a slanted window is not cut to a band
