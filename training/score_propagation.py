@@ -23,8 +23,7 @@ import torch
 
 from dels_blender.core.config import FusionOptions
 from dels_blender.core.models.propagation import propagate
-from dels_blender.core.plane_fill import fill_planes
-from dels_blender.core.plane_smoothing import smooth_planes
+from dels_blender.core.pipeline import finish_view
 from dels_blender.core.weights_io import BUNDLED, load_weights
 
 from .evaluate import depth_metrics
@@ -46,11 +45,10 @@ def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOp
                              b["cand_confidence"])
     conf = s["confidence"].astype(np.float32)
     before = depth_metrics(np.where(conf >= beta, s["depth"], 0), s["gt"])
-    depth = depth[0].cpu().numpy()
-    if plane_fill:
-        depth, conf, _ = fill_planes(s["image"], depth, conf, s["cand_depth"], s["cand_confidence"].astype(np.float32))
-    if smooth:
-        depth = smooth_planes(torch.from_numpy(depth), torch.from_numpy(conf)).numpy()
+    depth, conf = finish_view(s["image"], depth[0], torch.from_numpy(conf), torch.from_numpy(s["cand_depth"]),
+                              torch.from_numpy(s["cand_confidence"].astype(np.float32)),
+                              FusionOptions(plane_fill=plane_fill, smooth=smooth))
+    depth, conf = depth.cpu().numpy(), conf.cpu().numpy()
     after = depth_metrics(np.where(conf >= beta, depth, 0), s["gt"])
     return {"seed": s["seed"], **{f"before_{k}": round(100 * before[k], 2) for k in KEYS},
             **{k: round(100 * after[k], 2) for k in KEYS}}

@@ -7,6 +7,7 @@ import time
 import warnings
 from typing import Callable, Optional
 
+import numpy as np
 import torch
 
 from .camera_refinement import AUTO_OFF_PX, refine_cameras
@@ -83,10 +84,18 @@ def fuse_view(net: DelsNet, ref: View, fo, cd: torch.Tensor, cc: torch.Tensor, c
         # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
         fd = propagate(net.propagation_passes(), image_tensor(ref, cd.device), fd[None], fc[None],
                        cd[None], cv[None], cc[None])[0][0]
+    return finish_view(ref.image, fd, fc, torch.where(cv, cd, torch.zeros_like(cd)), cc, fo)
+
+
+def finish_view(image: np.ndarray, fd: torch.Tensor, fc: torch.Tensor, cand_depth: torch.Tensor,
+                cand_conf: torch.Tensor, fo) -> tuple[torch.Tensor, torch.Tensor]:
+    """A view's last steps after its propagation, where `fo` (FusionOptions) has them: the plane fill, then the
+    plane smoothing. image [H, W, 3] uint8; fd, fc [H, W]; the candidates' depths (0 where none) and confidences
+    [N, H, W] -> depth and confidence [H, W] before the β filter, on fd's device (training.score_propagation
+    runs the same on cached fusions)."""
     if fo.plane_fill:
-        pd, pc, _ = fill_planes(ref.image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
-                                torch.where(cv, cd, torch.zeros_like(cd)).float().cpu().numpy(),
-                                cc.float().cpu().numpy())
+        pd, pc, _ = fill_planes(image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
+                                cand_depth.float().cpu().numpy(), cand_conf.float().cpu().numpy())
         fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
     if fo.smooth:
         fd = smooth_planes(fd, fc)

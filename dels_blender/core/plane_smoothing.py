@@ -58,7 +58,7 @@ def smooth_planes(depth: torch.Tensor, confidence: Optional[torch.Tensor] = None
     sy = torch.zeros((H, W), device=dev)
     tol = float(opts.tol)
     fitted = torch.zeros((H, W), dtype=torch.bool, device=dev)
-    for _ in range(int(opts.fits)):
+    for fit in range(int(opts.fits)):
         # weighted least squares of w / w_centre = c + a·x + b·y, x and y the offsets / radius: inverse depth
         # relative to the centre's is near 1, so float32 is well conditioned at any depth scale
         S = torch.zeros((9, H, W), device=dev)
@@ -66,7 +66,8 @@ def smooth_planes(depth: torch.Tensor, confidence: Optional[torch.Tensor] = None
         for dy, dx in offsets:
             ln = padded[r + dy:r + dy + H, r + dx:r + dx + W]
             x, y = dx / r, dy / r
-            plane = torch.log((1 + sx * x + sy * y).clamp_min(1e-3))
+            # the first fit's plane is flat (log 1 = 0): no need to compute it
+            plane = torch.log((1 + sx * x + sy * y).clamp_min(1e-3)) if fit else 0.0
             on = (centre - ln - plane).abs() < tol  # False where either is NaN
             m = on * padded_w[r + dy:r + dy + H, r + dx:r + dx + W]
             rel = torch.where(on, torch.exp(centre - ln), torch.zeros_like(ln)) * m
