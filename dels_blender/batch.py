@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--no-subpartition] [--no-refiner] [--no-second-search] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--no-subpartition] [--no-refiner] [--no-second-search] [--no-multiview] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
         [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
@@ -47,6 +47,9 @@ def _parser():
     p.add_argument("--no-second-search", action="store_true",
                    help="search each source once, from the constant initial depth, instead of searching it again "
                         "from the first depth map and keeping each pixel's more confident estimate (about half the time)")
+    p.add_argument("--no-multiview", action="store_true",
+                   help="search each source once in the first round, on its pair alone (the paper's), instead of also with "
+                        "the correlation averaged over all the reference's sources (two candidates per source)")
     p.add_argument("--no-propagation", action="store_true",
                    help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
     p.add_argument("--no-plane-fill", action="store_true",
@@ -147,6 +150,8 @@ def run(argv) -> None:
         s.refiner = False
     if args.no_second_search:
         s.second_search = False
+    if args.no_multiview:
+        s.multiview = False
     if args.no_propagation:
         s.propagation = False
     if args.paper_fusion:

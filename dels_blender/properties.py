@@ -35,6 +35,11 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Second Search", default=True,
         description="Search each source again, started at each pixel from the first depth map, and keep each "
                     "pixel's more confident estimate (about twice the search time); off: one search from a constant depth")
+    multiview: BoolProperty(
+        name="Multi-View Matching", default=True,
+        description="In the first search, also match each pixel against all its source photos at once, a second "
+                    "candidate per source for the fusion (about twice the search time); off: each source photo "
+                    "alone, as the paper does")
     propagation: BoolProperty(
         name="Learned Propagation", default=True,
         description="Let the weights' propagation net correct each view's fused depth from its neighbourhood "
@@ -105,7 +110,7 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             refine_cameras=self.refine_cameras.lower(),
             search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
                                  subpartition=self.subpartition, refiner=self.refiner,
-                                 second_search=self.second_search),
+                                 second_search=self.second_search, multiview=self.multiview),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
                                  coherent=self.coherent_fusion, propagate=self.propagation,
                                  plane_fill=self.plane_fill, smooth=self.plane_smoothing),

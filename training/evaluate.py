@@ -344,6 +344,8 @@ def main(argv=None):
                     help="leave each depth as it is (no local plane smoothing after the fill)")
     ap.add_argument("--no-second-search", action="store_true",
                     help="one search per source from the constant initial depth (no second search from the first depth map)")
+    ap.add_argument("--no-multiview", action="store_true",
+                    help="each source searched on its pair alone (no multi-view candidates)")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,
@@ -356,7 +358,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
     search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition,
-                           refiner=not args.no_refiner, second_search=not args.no_second_search)
+                           refiner=not args.no_refiner, second_search=not args.no_second_search,
+                           multiview=not args.no_multiview)
     model = load_weights(args.weights, "cpu")
     fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion,
                            propagate=not args.no_propagation, plane_fill=not args.no_plane_fill,

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-second-search", action="store_true",
                    help="search each source once, from the constant initial depth, instead of searching it again "
                         "from the first depth map and keeping each pixel's more confident estimate (about half the time)")
+    r.add_argument("--no-multiview", action="store_true",
+                   help="search each source once in the first round, on its pair alone (the paper's), instead of also with "
+                        "the correlation averaged over all the reference's sources (two candidates per source)")
     r.add_argument("--no-propagation", action="store_true",
                    help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
     r.add_argument("--no-plane-fill", action="store_true",
@@ -96,7 +99,7 @@ def run_reconstruct(args) -> int:
                      threads=args.threads, refine_cameras=args.refine_cameras,
                      search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations],
                                          subpartition=not args.no_subpartition, refiner=not args.no_refiner,
-                                         second_search=not args.no_second_search),
+                                         second_search=not args.no_second_search, multiview=not args.no_multiview),
                      fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
                                           coherent=not args.paper_fusion, propagate=not args.no_propagation,
                                           plane_fill=not args.no_plane_fill, smooth=not args.no_smoothing))

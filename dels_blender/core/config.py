@@ -7,7 +7,8 @@ from typing import Optional
 
 @dataclass
 class SearchOptions:
-    """DELS search parameters (the paper's, and two additions: `subpartition`, `refiner`)."""
+    """DELS search parameters (the paper's, and our additions: `subpartition`, `refiner`, `second_search`,
+    `multiview`)."""
 
     k: int = 12                                  # partitions: inner 1..k-2, outer 0 and k-1
     iterations: tuple[int, int, int] = (2, 2, 4)  # I_0, I_1, I_2 (full, half, quarter)
@@ -24,6 +25,11 @@ class SearchOptions:
     # pixel keeps the more confident of its two estimates; then the fusion and the rest run again. About
     # doubles the search's time (MODEL.md, Session 25)
     second_search: bool = True
+    # our addition: in the first round each source is searched once more with its ER-Net's correlation averaged
+    # over all the sources, at the depths its samples stand for (classical MVS's multi-view cost; the deformable
+    # response stays the pair's), and that candidate joins the pair's in the fusion; the second search keeps the
+    # pairs (MODEL.md, Session 29)
+    multiview: bool = True
 
 
 ITERATION_PRESETS = {

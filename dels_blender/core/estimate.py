@@ -10,8 +10,9 @@ import torch
 import torch.nn.functional as F
 
 from .config import SearchOptions
-from .geometry import EpipolarLines, epipolar_lines, relative_pose, scale_intrinsics
+from .geometry import EpipolarLines, LineTransfer, epipolar_lines, line_transfer, relative_pose, scale_intrinsics
 from .models import DelsNet, ERNet
+from .models.ernet import line_steps
 from .search import SearchResult, dels_search, finish
 
 LEVELS = (2, 1, 0)
@@ -58,16 +59,28 @@ def level_lines(K_ref: torch.Tensor, K_src: torch.Tensor, cam_ref: torch.Tensor,
     return out
 
 
-def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, again: bool = False):
+def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, again: bool = False,
+                       others: Optional[Sequence[tuple[ViewFeatures, Sequence[EpipolarLines]]]] = None):
+    """ER-Net as the search's classifier for the pair (ref, src). others: the reference's other sources as
+    (their features, their lines per level): the ER-Net's correlation is then averaged over all sources at
+    the depths its samples stand for (SearchOptions.multiview)."""
     ernets = net.search_nets(again)[0]
     ctx: dict[int, torch.Tensor] = {}  # reference context per level, constant over iterations
+    transfers: dict[int, list[LineTransfer]] = {}   # per level, constant over iterations
 
     def classify(level: int, L: EpipolarLines, E: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         ernet = ernets[level]
         if level not in ctx:
             ctx[level] = ernet.context(ref.pyr[level])
         center = L.residual_to_point(E)
-        return ernet(ref.pyr[level], src.pyr[level], center, L.dir, delta, ctx[level])
+        views = None
+        if others:
+            # where this line's samples land in each other source at this level
+            if level not in transfers:
+                transfers[level] = [line_transfer(L, lines[level], f.pyr[level][0].shape[-2:]) for f, lines in others]
+            Es = torch.addcmul(E.unsqueeze(-1), delta.unsqueeze(-1), line_steps(device=E.device, dtype=E.dtype))
+            views = [(f.pyr[level][0], *t.grid(Es)) for (f, _), t in zip(others, transfers[level])]
+        return ernet(ref.pyr[level], src.pyr[level], center, L.dir, delta, ctx[level], views)
     return classify
 
 
@@ -95,14 +108,16 @@ def refine(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, L0: EpipolarLines
 def estimate_depth(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, lines: Sequence[EpipolarLines],
                    opts: SearchOptions, levels: Sequence[int] = LEVELS, record: bool = False,
                    cancel: Optional[Callable[[], bool]] = None,
-                   on_iteration: Optional[Callable[[int, int], None]] = None, again: bool = False):
+                   on_iteration: Optional[Callable[[int, int], None]] = None, again: bool = False,
+                   others: Optional[Sequence[tuple[ViewFeatures, Sequence[EpipolarLines]]]] = None):
     """-> (SearchResult, confidence [B, H, W]). again=True: the second search, from a per-pixel start,
     with the second search's own ER-Nets and C-Net where the file has them (DelsNet.search_nets); those
     are trained with partitions centred on the estimate (search.dels_search's `centred`, so that a right
     start can stay), and so run with them. Without them the second search is the first's nets on the
-    paper's partitions, as measured in Session 25 (centring alone moved the split by -0.1 within 2 %)."""
+    paper's partitions, as measured in Session 25 (centring alone moved the split by -0.1 within 2 %).
+    others: `network_classifier`'s (the multi-view correlation)."""
     centred = again and net.ernets_again is not None
-    res = dels_search(network_classifier(net, ref, src, again), lines, opts, levels=levels, record=record,
+    res = dels_search(network_classifier(net, ref, src, again, others), lines, opts, levels=levels, record=record,
                       cancel=cancel, on_iteration=on_iteration, centred=centred)
     if opts.refiner and net.refiner is not None and levels[-1] == 0:
         res = refine(net, ref, src, lines[0], res)

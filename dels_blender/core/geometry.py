@@ -100,6 +100,73 @@ class EpipolarLines:
         return (d_far - d_near).abs()
 
 
+@dataclass
+class LineTransfer:
+    """Where the points of one source's epipolar lines land in another source's image.
+
+    Along a reference pixel's line in source j the depth is a 1-D projective function of the residual E,
+    and so is the point it projects to in source k: per pixel, (x, y) = (a + b E) / (c + e E). The
+    coefficients are kept in grid_sample's normalised coordinates of source k's image (size_k), so a
+    search iteration pays a few multiply-adds per sample instead of a depth and a projection.
+    All fields [B, H, W]; z0 + z1 E is the depth's denominator, whose sign tells the side of source k
+    the point is on."""
+
+    ax: torch.Tensor
+    bx: torch.Tensor
+    ay: torch.Tensor
+    by: torch.Tensor
+    c: torch.Tensor
+    e: torch.Tensor
+    z0: torch.Tensor
+    z1: torch.Tensor
+    E_lo: torch.Tensor
+    E_hi: torch.Tensor
+    valid: torch.Tensor
+
+    def grid(self, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Residuals E [B, H, W, n] on source j's lines -> (grid [B, H, W, n, 2] normalised coordinates in
+        source k, in-image mask [B, H, W, n] float: a point in front of source k and inside its image; elsewhere the
+        grid is only finite)."""
+        f = lambda t: t.unsqueeze(-1)   # noqa: E731  [B, H, W] -> [B, H, W, 1]
+        # residuals off the line's valid part take its ends' points, as EpipolarLines.clamp_residual does (the
+        # depth ~0 or ~infinity): the ends' evidence, where masking them lost 0.8 points per source (Session 29)
+        E = torch.clamp(E, f(self.E_lo) + _T_MARGIN, f(self.E_hi) - _T_MARGIN)
+        den = torch.addcmul(f(self.c), f(self.e), E)
+        ok = torch.addcmul(f(self.z0), f(self.z1), E).mul_(den) > 0
+        g = torch.empty(E.shape + (2,), dtype=E.dtype, device=E.device)
+        torch.addcmul(f(self.ax), f(self.bx), E, out=g[..., 0]).div_(den)
+        torch.addcmul(f(self.ay), f(self.by), E, out=g[..., 1]).div_(den)
+        ok &= (g.abs() < 1.0).all(-1)
+        ok &= f(self.valid)
+        # finite for grid_sample; the mask, not the grid, keeps the points that do not count out
+        return g.nan_to_num_(0.0).clamp_(-2.0, 2.0), ok.to(E.dtype)
+
+
+def line_transfer(Lj: "EpipolarLines", Lk: "EpipolarLines", size_k: tuple[int, int]) -> LineTransfer:
+    """The transfer from source j's lines Lj to source k's image (Lk: the same reference pixels' lines in
+    source k, at the same level; size_k = (H, W) of source k's image at that level)."""
+    dd = torch.float64
+    Az, Bz = Lj.A[:, 2].to(dd), Lj.Bv[:, 2].to(dd)
+    G, den0, d0 = Lj.G.to(dd), Lj.den0.to(dd), Lj.d0.to(dd)
+    # d(E) = (P + Q E) / (R + S E) on source j's line (EpipolarLines' residual form)
+    P, Q, R, S = G * d0, den0 * Bz, G, -den0 * Az
+    A, Bv = Lk.A.to(dd), Lk.Bv.to(dd)
+    # source k's point: (A_xy d + B_xy) / (A_z d + B_z), numerator and denominator times (R + S E)
+    nx0, nx1 = A[:, 0] * P + Bv[:, 0] * R, A[:, 0] * Q + Bv[:, 0] * S
+    ny0, ny1 = A[:, 1] * P + Bv[:, 1] * R, A[:, 1] * Q + Bv[:, 1] * S
+    c, e = A[:, 2] * P + Bv[:, 2] * R, A[:, 2] * Q + Bv[:, 2] * S
+    Hk, Wk = size_k
+    # normalised coordinates: x * 2 / W - 1 (pixel-centre convention, align_corners=False)
+    ax, bx = nx0 * (2.0 / Wk) - c, nx1 * (2.0 / Wk) - e
+    ay, by = ny0 * (2.0 / Hk) - c, ny1 * (2.0 / Hk) - e
+    # one scale per pixel keeps float32 in range at any scene scale (the map is homogeneous)
+    scale = torch.stack([ax, bx, ay, by, c, e]).abs().amax(0).clamp_min(1e-300)
+    zs = torch.stack([R, S]).abs().amax(0).clamp_min(1e-300)
+    f = torch.float32
+    return LineTransfer(*(t.div(scale).to(f) for t in (ax, bx, ay, by, c, e)), R.div(zs).to(f), S.div(zs).to(f),
+                        Lj.E_lo, Lj.E_hi, Lj.valid & Lk.valid)
+
+
 def relative_pose(cam_from_world_ref: torch.Tensor, cam_from_world_src: torch.Tensor) -> torch.Tensor:
     """src_from_ref [..., 4, 4]."""
     return cam_from_world_src @ torch.linalg.inv(cam_from_world_ref)

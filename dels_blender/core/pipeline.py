@@ -169,8 +169,9 @@ def reconstruct(scene: Scene, config: DelsConfig,
     for n in needed:
         prepared[n] = prepare_view(scene.view(n), config.max_size)
 
-    iters_per_pair = sum(opts.iterations[j] for j in LEVELS) * (2 if opts.second_search else 1)
-    total = sum(len(ss) for _, ss, _ in plan) * iters_per_pair
+    searches = 1 + int(opts.second_search)
+    total = sum(len(ss) * (searches + int(opts.multiview and len(ss) > 1)) for _, ss, _ in plan) \
+        * sum(opts.iterations[j] for j in LEVELS)
     done = [0]
 
     def on_iteration(level, i):
@@ -196,30 +197,45 @@ def reconstruct(scene: Scene, config: DelsConfig,
             Kr = torch.as_tensor(ref.K, dtype=torch.float64, device=device)[None]
             Tr = torch.as_tensor(ref.cam_from_world, dtype=torch.float64, device=device)[None]
 
-            def search_sources(start: torch.Tensor, again: bool = False):
-                """Each source's search from start ([1] constant or [1, H, W] per pixel; again=True: the
-                second search, with its own nets where the file has them) -> the candidates' depths,
-                confidences, ΔD and valid masks, [N, H, W] each."""
-                out = []
-                for si, s in enumerate(srcs):
-                    msg[0] = f"view {vi + 1}/{len(plan)} {r}: source {si + 1}/{len(srcs)}"
+            def source_lines(start: torch.Tensor) -> list:
+                """Each source's epipolar lines per level from start ([1] constant or [1, H, W] per pixel)."""
+                lines = []
+                for s in srcs:
                     src = prepared[s]
                     Ks = torch.as_tensor(src.K, dtype=torch.float64, device=device)[None]
                     Ts = torch.as_tensor(src.cam_from_world, dtype=torch.float64, device=device)[None]
-                    lines = level_lines(Kr, Ks, Tr, Ts, (H, W), start)
-                    res, conf = estimate_depth(net, feats[r], feats[s], lines, opts, cancel=cancel,
-                                               on_iteration=on_iteration, again=again)
+                    lines.append(level_lines(Kr, Ks, Tr, Ts, (H, W), start))
+                return lines
+
+            def search_sources(lines: list, again: bool = False, multiview: bool = False):
+                """Each source's search on its lines (`source_lines`; again=True: the second search, with its own
+                nets where the file has them; multiview=True: with the correlation averaged over all the sources)
+                -> the candidates' depths, confidences, ΔD and valid masks, [N, H, W] each."""
+                out = []
+                for si, s in enumerate(srcs):
+                    msg[0] = f"view {vi + 1}/{len(plan)} {r}: source {si + 1}/{len(srcs)}"
+                    others = [(feats[o], lines[oi]) for oi, o in enumerate(srcs) if oi != si] if multiview else None
+                    res, conf = estimate_depth(net, feats[r], feats[s], lines[si], opts, cancel=cancel,
+                                               on_iteration=on_iteration, again=again, others=others)
                     out.append((res.depth[0], conf[0], res.delta_depth[0], res.valid[0]))
                 return tuple(torch.stack(x) for x in zip(*out))
 
             start = torch.tensor([d0], dtype=torch.float64, device=device)
-            cands = search_sources(start)
+            lines = source_lines(start)
+            cands = search_sources(lines)
+            if opts.multiview and len(srcs) > 1:
+                # each source also searched with the multi-view correlation: its candidate beside the pair's
+                # (not instead: alone, the sources' errors become alike and the fusion loses more than they
+                # gain; MODEL.md, Session 29)
+                cands = tuple(torch.cat(x) for x in zip(cands, search_sources(lines, multiview=True)))
             fd, fc = fuse_view(net, ref, config.fusion, *cands)
             if opts.second_search:
                 # the first round's depth map (before the β filter, so no run's β changes it) as each
                 # pixel's start; each source's pixel keeps the more confident of its two estimates
                 start = torch.where(fd > 0, fd.double(), start.view(1, 1))[None]
-                again = search_sources(start, again=True)
+                again = search_sources(source_lines(start), again=True)
+                # each of a source's first-round candidates (the pair's, the multi-view one) against its second
+                again = tuple(x.repeat(len(cands[0]) // len(srcs), 1, 1) for x in again)
                 pick = again[1] > cands[1]
                 cands = tuple(torch.where(pick, b, a) for a, b in zip(cands, again))
                 fd, fc = fuse_view(net, ref, config.fusion, *cands)
@@ -231,10 +247,11 @@ def reconstruct(scene: Scene, config: DelsConfig,
             vr = ViewResult(r, depth, confm, ref.K.copy(), ref.cam_from_world.copy(), ref.image,
                             list(srcs), time.time() - t0, pts)
             if keep_candidates:
+                # with the multi-view correlation each source has two: the pair's, then the multi-view one
                 vr.candidates = [dict(source=s, depth=d.float().cpu().numpy(), confidence=c.float().cpu().numpy(),
                                       delta_depth=dd.float().cpu().numpy(), K=prepared[s].K.copy(),
                                       cam_from_world=prepared[s].cam_from_world.copy())
-                                 for s, d, c, dd in zip(srcs, cand_d, cand_c, cand_dd)]
+                                 for s, d, c, dd in zip(srcs * (len(cand_d) // len(srcs)), cand_d, cand_c, cand_dd)]
             results.append(vr)
             log.info("%s: %.1f s, %d points", r, time.time() - t0, len(pts))
     feats.clear()

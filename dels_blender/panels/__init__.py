@@ -50,6 +50,7 @@ class VIEW3D_PT_dels_reconstruct(_DelsPanel, bpy.types.Panel):
         col.prop(s, "subpartition")
         col.prop(s, "refiner")
         col.prop(s, "second_search")
+        col.prop(s, "multiview")
         col.prop(s, "coherent_fusion")
         col.prop(s, "propagation")
         col.prop(s, "plane_fill")

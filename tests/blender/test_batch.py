@@ -55,7 +55,7 @@ def test_batch_main_in_process(tmp_path):
     blend, ply = str(tmp_path / "out" / "r.blend"), str(tmp_path / "out" / "r.ply")
     code = batch.main(["--colmap", d["sparse"], "--images", d["images"],
                        "--refs", "view_000.png,view_002", "--blend", blend, "--ply", ply,
-                       "--output", "both", "--no-subpartition", "--no-refiner", "--no-second-search", "--no-propagation", "--no-plane-fill", "--no-smoothing", "--paper-fusion", *_fast(h.random_weights())])
+                       "--output", "both", "--no-subpartition", "--no-refiner", "--no-second-search", "--no-multiview", "--no-propagation", "--no-plane-fill", "--no-smoothing", "--paper-fusion", *_fast(h.random_weights())])
     assert code == 0
     coll = bpy.data.collections["DELS Reconstruction"]
     summ = h.summary(coll)
@@ -63,6 +63,7 @@ def test_batch_main_in_process(tmp_path):
     assert summ["config"]["search"]["subpartition"] is False
     assert summ["config"]["search"]["refiner"] is False
     assert summ["config"]["search"]["second_search"] is False
+    assert summ["config"]["search"]["multiview"] is False
     assert summ["config"]["fusion"]["coherent"] is False
     assert summ["config"]["fusion"]["propagate"] is False
     assert summ["config"]["fusion"]["plane_fill"] is False

@@ -72,6 +72,7 @@ def test_reconstruct_outputs(tmp_path):
     assert cfg["search"]["subpartition"] is True     # the default: refined inside the last partition
     assert cfg["search"]["refiner"] is True          # the default: the weights' refiner, where they have one
     assert cfg["search"]["second_search"] is True    # the default: each source searched again from the first map
+    assert cfg["search"]["multiview"] is True        # the default: the correlation averaged over all sources
     assert cfg["fusion"]["coherent"] is True         # the default: coherent per-view fusion
     assert cfg["fusion"]["propagate"] is True        # the default: the weights' propagation, where they have one
     assert cfg["fusion"]["plane_fill"] is True       # the default: flat regions take their surroundings' plane

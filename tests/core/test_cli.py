@@ -68,12 +68,13 @@ def test_refs_option_limits_the_references(scene_dir, weights, tmp_path):
 
 
 def test_no_subpartition_no_refiner_and_paper_fusion_reach_the_job(scene_dir, weights, tmp_path):
-    """--no-subpartition, --no-refiner and --no-second-search reach the search, --paper-fusion, --no-propagation and
+    """--no-subpartition, --no-refiner, --no-second-search and --no-multiview reach the search, --paper-fusion, --no-propagation and
     --no-plane-fill and --no-smoothing the per-view fusion (the summary records the configuration the job ran)."""
     names = sorted(os.listdir(os.path.join(scene_dir, "images")))
     search, fusion = {}, {}
     for flag in ((), ("--no-subpartition",), ("--no-refiner",), ("--paper-fusion",), ("--no-propagation",),
-                 ("--no-plane-fill",), ("--no-smoothing",), ("--no-second-search",)):
+                 ("--no-plane-fill",), ("--no-smoothing",), ("--no-second-search",),
+                 ("--no-multiview",)):
         out = str(tmp_path / f"out{'_'.join(flag)}")
         r = cli("--colmap", os.path.join(scene_dir, "sparse"), "--images", os.path.join(scene_dir, "images"),
                 "--out", out, "--refs", names[0], "--num-sources", "1", "--weights", weights, "--no-fuse", *flag)
@@ -93,6 +94,8 @@ def test_no_subpartition_no_refiner_and_paper_fusion_reach_the_job(scene_dir, we
     assert fusion[("--no-smoothing",)]["plane_fill"] is True
     assert search[()]["second_search"] is True and search[("--no-second-search",)]["second_search"] is False
     assert search[("--no-second-search",)]["refiner"] is True
+    assert search[()]["multiview"] is True and search[("--no-multiview",)]["multiview"] is False
+    assert search[("--no-multiview",)]["second_search"] is True
 
 
 def test_refine_cameras_writes_the_refined_model(weights, tmp_path):

@@ -42,7 +42,7 @@ def test_the_second_search_starts_at_the_first_depth_map_and_keeps_the_more_conf
     torch.manual_seed(0)
     net = DelsNet().eval()
     one = DelsConfig(num_sources=2, max_size=0, device="cpu", refs=list(gts), threads=1, refine_cameras="off",
-                     search=SearchOptions(iterations=(1, 1, 2), second_search=False),
+                     search=SearchOptions(iterations=(1, 1, 2), second_search=False, multiview=False),
                      fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False))
     first = pipeline.reconstruct(scene, one, model=net, keep_candidates=True)
     starts, ticks = [], []
@@ -125,7 +125,7 @@ def test_the_pipeline_s_first_round_stays_the_first_search_s_with_nets_of_the_se
     two = DelsConfig(num_sources=2, max_size=0, device="cpu", refs=list(gts), threads=1, refine_cameras="off",
                      search=SearchOptions(iterations=(1, 1, 2)),
                      fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False))
-    one = dataclasses.replace(two, search=dataclasses.replace(two.search, second_search=False))
+    one = dataclasses.replace(two, search=dataclasses.replace(two.search, second_search=False, multiview=False))
     depth = lambda model, cfg: pipeline.reconstruct(scene, cfg, model=model).views[0].depth  # noqa: E731
     base = depth(net, one)
     assert np.array_equal(depth(grown, one), base)

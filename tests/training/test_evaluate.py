@@ -120,7 +120,7 @@ def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):
 
 
 def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
-    """--sample --iterations and --no-second-search reach the search, --paper-fusion, --no-plane-fill and --no-smoothing
+    """--sample --iterations, --no-second-search and --no-multiview reach the search, --paper-fusion, --no-plane-fill and --no-smoothing
     the fusion and
     --refine-cameras the cameras, and only the default search, fusion and cameras may rewrite the shipped claim
     (sample_metrics.json); the scoring itself is replaced here, the plumbing is real."""
@@ -131,7 +131,7 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None, propagate=True,
                     plane_fill=True, smooth=True):
         seen.append((search.iterations, coherent, refine_cameras, plane_fill) + (() if search.second_search else ("one",))
-                    + (() if smooth else ("rough",)))
+                    + (() if smooth else ("rough",)) + (() if search.multiview else ("pairs",)))
         assert propagate
         return {"ca<2%": 0.5}
 
@@ -149,6 +149,8 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "rough") and claim.read_text() == "{}"
     ev.main(["--sample", "--no-second-search"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "one") and claim.read_text() == "{}"
+    ev.main(["--sample", "--no-multiview"])
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "pairs") and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "on", True) and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras", "off"])

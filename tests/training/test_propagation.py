@@ -28,7 +28,8 @@ def test_cached_fusions_train_the_propagation_net_alone_and_resume(tmp_path, cap
     assert len(made) >= 2
     z = np.load(made[0])
     assert z["image"].shape == (72, 96, 3) and z["depth"].shape == z["gt"].shape == (72, 96)
-    assert z["cand_depth"].shape[1:] == (72, 96) and 1 <= z["cand_depth"].shape[0] <= 2
+    # each source's candidate from its pair, and its multi-view one (the pipeline's default since session 29)
+    assert z["cand_depth"].shape[1:] == (72, 96) and 2 <= z["cand_depth"].shape[0] <= 4
     assert int(z["seed"]) >= fusion_cache.FUSION_SEED0 and (z["depth"] > 0).mean() > 0.5
     st, log = str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
     common = ["--data", str(data), "--weights", w, "--state", st, "--log", log, "--crop", "64x64",
@@ -234,7 +235,7 @@ def test_a_scene_folder_s_fusions_score_the_shipped_propagation_plane_fill_and_s
     files = sorted(os.listdir(data))
     assert files == [f"scene_{i:02d}.npz" for i in range(6)]
     z = np.load(data / files[0])
-    assert z["depth"].shape == z["gt"].shape == z["image"].shape[:2] and z["cand_depth"].shape[0] == 4
+    assert z["depth"].shape == z["gt"].shape == z["image"].shape[:2] and z["cand_depth"].shape[0] == 8   # 4 sources, each its pair's and its multi-view candidate
 
     def score(*extra):
         assert score_propagation.main(["--data", str(data / "scene_*.npz"), "--threads", "2", *extra]) is None

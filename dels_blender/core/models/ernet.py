@@ -29,6 +29,11 @@ def _row_chunks(B: int, H: int, device: torch.device) -> int:
     return t
 
 
+def line_steps(n: int = NUM_SAMPLES, device=None, dtype=torch.float32) -> torch.Tensor:
+    """[n] the samples' positions along the line in partition widths: δ/2 apart around the estimate."""
+    return (torch.arange(n, device=device, dtype=dtype) - (n - 1) / 2) * 0.5
+
+
 def sample_along_line(feat: torch.Tensor, center: torch.Tensor, direction: torch.Tensor,
                       delta: torch.Tensor, n: int = NUM_SAMPLES):
     """Bilinear samples of feat along each pixel's line.
@@ -41,7 +46,7 @@ def sample_along_line(feat: torch.Tensor, center: torch.Tensor, direction: torch
     """
     B, C, Hs, Ws = feat.shape
     _, _, H, W = center.shape
-    steps = (torch.arange(n, device=feat.device, dtype=feat.dtype) - (n - 1) / 2) * 0.5  # [n]
+    steps = line_steps(n, feat.device, feat.dtype)
     # normalised grid coordinates g = a + b * step, per pixel a and b
     scale = torch.tensor([2.0 / Ws, 2.0 / Hs], device=feat.device, dtype=feat.dtype)
     a = (center.permute(0, 2, 3, 1) * scale - 1.0).contiguous()                 # [B, H, W, 2]
@@ -63,6 +68,19 @@ def sample_along_line(feat: torch.Tensor, center: torch.Tensor, direction: torch
     s = F.grid_sample(feat, grid.view(B * t, H // t, W * n, 2), mode="bilinear",
                       padding_mode="zeros", align_corners=False)   # [B*t, C, H/t, W*n]
     return s.view(B * t, C, (H // t) * W, n), inb
+
+
+def sample_at_grid(feat: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of feat [B, C, Hs, Ws] at grid [B, H, W, n, 2] (normalised coordinates, finite)
+    -> samples in `sample_along_line`'s layout [N, C, P, n]."""
+    B, C, Hs, Ws = feat.shape
+    _, H, W, n, _ = grid.shape
+    t = _row_chunks(B, H, feat.device)
+    if t > 1:
+        feat = feat.expand(t, C, Hs, Ws)
+    s = F.grid_sample(feat, grid.view(B * t, H // t, W * n, 2), mode="bilinear", padding_mode="zeros",
+                      align_corners=False)
+    return s.view(B * t, C, (H // t) * W, n)
 
 
 def group_correlation(ref: torch.Tensor, samples: torch.Tensor, groups: int) -> list[torch.Tensor]:
@@ -102,14 +120,32 @@ class LineLevel(nn.Module):
         self.corr = nn.Conv2d(groups * NUM_SAMPLES, out_ch, 1, bias=False)
         self.mask = nn.Conv2d(NUM_SAMPLES, out_ch, 1, bias=False)
 
-    def forward(self, ref, src, center, direction, delta):
+    def forward(self, ref, src, center, direction, delta, others=None):
         """-> (projection [B, out_ch, H, W] channels last, correlation profile [B, H, W, n]:
-        the cosine similarity of each sample to the reference feature)."""
+        the cosine similarity of each sample to the reference feature).
+
+        others: the other sources of the reference, as (features, grid [B, H, W, n, 2], in-image mask
+        [B, H, W, n]): where the points of this line's samples land in them (geometry.LineTransfer.grid). The correlation (and so the profile) is
+        then the mean over every source in whose image the sample lies, this one included: the multi-view
+        matching cost of classical MVS, which the single pair's cosine is a noisy sample of (MODEL.md,
+        Session 29). The deformable response stays this source's."""
         s, inb = sample_along_line(src, center, direction, delta)
         N, C, P, n = s.shape
         B, H, W, _ = inb.shape
         G = self.groups
         corr = group_correlation(ref, s, G)
+        if others:
+            count = inb.view(N, P, n).clone()
+            corr = [c * count for c in corr]   # zero where the sample left the image anyway
+            for feat, grid, mk in others:
+                sk = sample_at_grid(feat, grid)
+                mk = mk.view(N, P, n)
+                for g, ck in enumerate(group_correlation(ref, sk, G)):
+                    corr[g].addcmul_(ck, mk)
+                count += mk
+                del sk
+            count.clamp_(min=1.0)
+            corr = [c.div_(count) for c in corr]
         o = self.deform.out_channels
         w_def = self.deform.weight.view(o, C, n)
         w_cor = self.corr.weight.view(o, G, n)
@@ -197,11 +233,12 @@ class ERNet(nn.Module):
     def context(self, ref_pyr) -> torch.Tensor:
         return self.ctx0(ref_pyr[0])
 
-    def forward(self, ref_pyr, src_pyr, center, direction, delta, ctx=None):
+    def forward(self, ref_pyr, src_pyr, center, direction, delta, ctx=None, others=None):
+        """others: `LineLevel.forward`'s, for the top scale (None: the paper's single pair)."""
         r0, r1, r2 = ref_pyr
         s0, s1, s2 = src_pyr
         ctx = self.context(ref_pyr) if ctx is None else ctx
-        l0, profile0 = self.line0(r0, s0, center, direction, delta)
+        l0, profile0 = self.line0(r0, s0, center, direction, delta, others)
         x0 = self.enc0(self.act(l0 + ctx))
         c1, d1, dl1 = self._down_line(center, direction, delta)
         x1 = self.enc1(self.act(self.line1(r1, s1, c1, d1, dl1)[0] + self.down1(x0)))
