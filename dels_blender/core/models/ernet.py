@@ -125,10 +125,10 @@ class LineLevel(nn.Module):
         the cosine similarity of each sample to the reference feature).
 
         others: the other sources of the reference, as (features, grid [B, H, W, n, 2], in-image mask
-        [B, H, W, n]): where the points of this line's samples land in them (geometry.LineTransfer.grid). The correlation (and so the profile) is
-        then the mean over every source in whose image the sample lies, this one included: the multi-view
-        matching cost of classical MVS, which the single pair's cosine is a noisy sample of (MODEL.md,
-        Session 29). The deformable response stays this source's."""
+        [B, H, W, n]): where the points of this line's samples land in them (geometry.LineTransfer.grid).
+        The correlation (and so the profile) is then the mean over every source in whose image the sample
+        lies, this one included: the multi-view matching cost of classical MVS, which the single pair's
+        cosine is a noisy sample of (MODEL.md, Session 29). The deformable response stays this source's."""
         s, inb = sample_along_line(src, center, direction, delta)
         N, C, P, n = s.shape
         B, H, W, _ = inb.shape
