@@ -13,6 +13,7 @@ from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
 from dels_blender.core.estimate import ViewFeatures, estimate_depth, level_lines
 from dels_blender.core.geometry import backproject, epipolar_lines, line_transfer, project, relative_pose
 from dels_blender.core.models.ernet import LineLevel, line_steps
+from training.evaluate import SAMPLE
 from .analytic import intrinsics, look_at
 
 
@@ -136,11 +137,7 @@ def test_the_pipeline_adds_each_source_s_multi_view_candidate_to_its_pair_s_wher
     assert not np.array_equal(on.views[0].depth, off.views[0].depth)
 
 
-SAMPLE_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-                          "dels_blender", "samples")
-
-
-@pytest.mark.skipif(not os.path.isdir(SAMPLE_DIR), reason="sample scene missing")
+@pytest.mark.skipif(not os.path.isdir(SAMPLE), reason="sample scene missing")
 def test_the_shipped_weights_match_more_pixels_with_the_multiview_correlation():
     """The bundled sample, its first view at 320 px against 4 sources, each source's own search (before the
     fusion): with the correlation averaged over the sources more pixels are within 2 % of the truth."""
@@ -148,7 +145,7 @@ def test_the_shipped_weights_match_more_pixels_with_the_multiview_correlation():
     from dels_blender.core.io.images import prepare_view
     from dels_blender.core.view_selection import select_sources
     from dels_blender.core.weights_io import load_weights
-    from training.evaluate import SAMPLE, gt_at, load_folder
+    from training.evaluate import gt_at, load_folder
     scene, gts = load_folder(SAMPLE)
     net = load_weights(None, "cpu").eval()
     r = sorted(gts)[0]

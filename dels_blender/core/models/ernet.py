@@ -44,8 +44,7 @@ def sample_along_line(feat: torch.Tensor, center: torch.Tensor, direction: torch
     in their order cut into N pieces of P (see `_row_chunks`), one pixel's n samples of a
     channel contiguous, which is how grid_sample writes them (no copy to another layout).
     """
-    B, C, Hs, Ws = feat.shape
-    _, _, H, W = center.shape
+    Hs, Ws = feat.shape[-2:]
     steps = line_steps(n, feat.device, feat.dtype)
     # normalised grid coordinates g = a + b * step, per pixel a and b
     scale = torch.tensor([2.0 / Ws, 2.0 / Hs], device=feat.device, dtype=feat.dtype)
@@ -61,18 +60,13 @@ def sample_along_line(feat: torch.Tensor, center: torch.Tensor, direction: torch
         hi = torch.maximum(t1, t2).amin(-1, keepdim=True)
         inb = ((steps > lo) & (steps < hi)).to(feat.dtype)                      # [B, H, W, n]
     # far-off positions (lines leaving the image) are clamped: grid_sample needs finite input
-    grid = grid.clamp_(-2.0, 2.0)
-    t = _row_chunks(B, H, feat.device)
-    if t > 1:
-        feat = feat.expand(t, C, Hs, Ws)
-    s = F.grid_sample(feat, grid.view(B * t, H // t, W * n, 2), mode="bilinear",
-                      padding_mode="zeros", align_corners=False)   # [B*t, C, H/t, W*n]
-    return s.view(B * t, C, (H // t) * W, n), inb
+    return sample_at_grid(feat, grid.clamp_(-2.0, 2.0)), inb
 
 
 def sample_at_grid(feat: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     """Bilinear samples of feat [B, C, Hs, Ws] at grid [B, H, W, n, 2] (normalised coordinates, finite)
-    -> samples in `sample_along_line`'s layout [N, C, P, n]."""
+    -> samples [N, C, P, n]: the pixels cut into N pieces of P rows (`_row_chunks`), which is how
+    grid_sample writes them (no copy to another layout). `sample_along_line` samples through it."""
     B, C, Hs, Ws = feat.shape
     _, H, W, n, _ = grid.shape
     t = _row_chunks(B, H, feat.device)
