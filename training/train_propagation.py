@@ -40,16 +40,10 @@ LOG = os.path.join(HERE, "logs", "propagation.jsonl")
 FIELDS = ("image", "depth", "confidence", "cand_depth", "cand_confidence", "gt")
 
 
-def load_fusion(path: str, sources: int = 4) -> dict:
-    """One cached fusion; the candidates padded with empty maps to `sources` (a scene where the
-    selection skipped a source has fewer), so that any files batch together."""
+def load_fusion(path: str) -> dict:
+    """One cached fusion: what the net reads, its ground truth and the scene's seed."""
     z = np.load(path)
-    s = {k: z[k] for k in FIELDS}
-    pad = sources - s["cand_depth"].shape[0]
-    if pad > 0:
-        for k in ("cand_depth", "cand_confidence"):
-            s[k] = np.concatenate([s[k], np.zeros((pad, *s[k].shape[1:]), s[k].dtype)])
-    return s | {"seed": int(z["seed"])}
+    return {k: z[k] for k in FIELDS} | {"seed": int(z["seed"])}
 
 
 def carried_adam_state(saved: dict, old, prop) -> dict:
@@ -78,12 +72,17 @@ def carried_adam_state(saved: dict, old, prop) -> dict:
 
 
 def as_batch(samples: list[dict], device) -> dict:
-    """numpy fusions of the same size -> the tensors propagation_loss takes, by its argument names."""
+    """numpy fusions of the same size -> the tensors propagation_loss takes, by its argument names. The
+    candidates are padded with empty maps to the batch's largest count: a scene where the selection skipped
+    a source has fewer, and the multi-view search gives each source two (fusion_cache)."""
+    n = max(s["cand_depth"].shape[0] for s in samples)
+    pad = lambda a: np.concatenate([a, np.zeros((n - len(a), *a.shape[1:]), a.dtype)])  # noqa: E731
     t = lambda k, dt=torch.float32: torch.as_tensor(np.stack([s[k] for s in samples])).to(device, dt)  # noqa: E731
+    tc = lambda k: torch.as_tensor(np.stack([pad(s[k]) for s in samples])).to(device, torch.float32)  # noqa: E731
     depth = t("depth")
-    cand = t("cand_depth")
+    cand = tc("cand_depth")
     return dict(image=t("image").permute(0, 3, 1, 2) / 255.0, depth=depth, confidence=t("confidence"),
-                cand_depth=cand, cand_valid=cand > 0, cand_confidence=t("cand_confidence"), gt=t("gt"))
+                cand_depth=cand, cand_valid=cand > 0, cand_confidence=tc("cand_confidence"), gt=t("gt"))
 
 
 def random_crop(s: dict, h: int, w: int, rng) -> dict:

@@ -30,6 +30,8 @@ def test_cached_fusions_train_the_propagation_net_alone_and_resume(tmp_path, cap
     assert z["image"].shape == (72, 96, 3) and z["depth"].shape == z["gt"].shape == (72, 96)
     # each source's candidate from its pair, and its multi-view one (the pipeline's default since session 29)
     assert z["cand_depth"].shape[1:] == (72, 96) and 2 <= z["cand_depth"].shape[0] <= 4
+    assert z["cand_delta_depth"].shape == z["cand_depth"].shape  # so that the fusion can be rerun from the cache
+    assert (z["cand_delta_depth"][z["cand_depth"] > 0] > 0).all()
     assert int(z["seed"]) >= fusion_cache.FUSION_SEED0 and (z["depth"] > 0).mean() > 0.5
     st, log = str(tmp_path / "state.pt"), str(tmp_path / "log.jsonl")
     common = ["--data", str(data), "--weights", w, "--state", st, "--log", log, "--crop", "64x64",
@@ -66,6 +68,25 @@ def test_cached_fusions_train_the_propagation_net_alone_and_resume(tmp_path, cap
     stem = "stem.0.0.weight"
     assert not torch.equal(after_pass["propagation_next.0." + stem], one["propagation." + stem])
     assert torch.load(st, weights_only=True)["propagation_step"] == 27
+
+
+def test_fusions_with_different_numbers_of_candidates_batch_together():
+    """A file of the multi-view search (two candidates per source) batches with one of pairs only, and with one
+    whose selection skipped a source: the shorter get empty candidates, which count as no candidate."""
+    rng = np.random.default_rng(0)
+
+    def sample(n):
+        return dict(image=rng.integers(0, 255, (8, 10, 3), dtype=np.uint8), depth=rng.random((8, 10), np.float32) + 1,
+                    confidence=rng.random((8, 10)).astype(np.float16), gt=rng.random((8, 10), np.float32) + 1,
+                    cand_depth=rng.random((n, 8, 10), np.float32) + 1,
+                    cand_confidence=rng.random((n, 8, 10)).astype(np.float16))
+
+    samples = [sample(8), sample(4), sample(3)]
+    b = train_propagation.as_batch(samples, "cpu")
+    assert b["cand_depth"].shape == b["cand_confidence"].shape == b["cand_valid"].shape == (3, 8, 8, 10)
+    assert b["cand_valid"].sum((2, 3)).tolist() == [[80] * 8, [80] * 4 + [0] * 4, [80] * 3 + [0] * 5]
+    assert torch.equal(b["cand_depth"][1, :4], torch.as_tensor(samples[1]["cand_depth"]))
+    assert b["image"].shape == (3, 3, 8, 10) and float(b["image"].max()) <= 1.0
 
 
 def test_an_extended_propagation_net_keeps_what_it_learnt():
