@@ -234,10 +234,11 @@ def reconstruct(scene: Scene, config: DelsConfig,
                 # pixel's start; each source's pixel keeps the more confident of its two estimates
                 start = torch.where(fd > 0, fd.double(), start.view(1, 1))[None]
                 again = search_sources(source_lines(start), again=True)
-                # each of a source's first-round candidates (the pair's, the multi-view one) against its second
-                again = tuple(x.repeat(len(cands[0]) // len(srcs), 1, 1) for x in again)
-                pick = again[1] > cands[1]
-                cands = tuple(torch.where(pick, b, a) for a, b in zip(cands, again))
+                # each of a source's first-round candidates (the pair's, the multi-view one) against its second:
+                # [candidates per source, sources, H, W] against [1, sources, H, W], broadcast
+                per = lambda x: x.view(-1, len(srcs), *x.shape[1:])  # noqa: E731
+                pick = per(again[1]) > per(cands[1])
+                cands = tuple(torch.where(pick, per(b), per(a)).flatten(0, 1) for a, b in zip(cands, again))
                 fd, fc = fuse_view(net, ref, config.fusion, *cands)
             cand_d, cand_c, cand_dd, _ = cands
             fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
