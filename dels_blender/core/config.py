@@ -55,7 +55,9 @@ class FusionOptions:
     """Per-view geometry-aware fusion and multi-view point fusion."""
 
     omega: float = 0.2            # confidence threshold for the candidate set N_ω
-    eta: float = 0.01             # relative depth threshold for averaging candidates
+    # relative depth threshold for averaging candidates: 0.02 since session 30 (0.01 before), chosen on 48 cached
+    # training fusions with the multi-view candidates (MODEL.md, Session 30)
+    eta: float = 0.02
     # addition: n* in N_ω is the candidate most coherent with its own neighbourhood (fusion.
     # local_agreement) less coherence_weight · log(ΔD / D), not simply the finest ΔD (the paper's,
     # coherent=False); chosen on training scenes, see MODEL.md
