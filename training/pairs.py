@@ -119,15 +119,23 @@ def make_batch(samples: list[dict], device) -> dict:
         size = next(d.shape for d in starts if d.ndim == 2)
         samples = [dict(s, depth0=np.broadcast_to(d, size)) for s, d in zip(samples, starts)]
 
-    def t(key, dtype=torch.float32):
-        return torch.as_tensor(np.stack([s[key] for s in samples]), dtype=dtype, device=device)
-    return dict(
+    def t(key, dtype=torch.float32, i=None):   # i: the i-th entry of a per-sample list (the other sources)
+        return torch.as_tensor(np.stack([s[key] if i is None else s[key][i] for s in samples]), dtype=dtype,
+                               device=device)
+    out = dict(
         ref=t("ref_image").permute(0, 3, 1, 2) / 255.0,
         src=t("src_image").permute(0, 3, 1, 2) / 255.0,
         K_ref=t("K_ref", torch.float64), K_src=t("K_src", torch.float64),
         T_ref=t("T_ref", torch.float64), T_src=t("T_src", torch.float64),
         depth=t("depth"), visible=t("visible", torch.bool), depth0=t("depth0", torch.float64),
     )
+    # the other sources (sample_pair's other_sources), as many as every pair of the batch has
+    m = min((len(s.get("other_images", ())) for s in samples), default=0)
+    if m:
+        out["others"] = [dict(image=t("other_images", i=i).permute(0, 3, 1, 2) / 255.0,
+                              K=t("K_others", torch.float64, i), T=t("T_others", torch.float64, i))
+                         for i in range(m)]
+    return out
 
 
 def crop_reference(view_depth: np.ndarray, K: np.ndarray, size: tuple[int, int], rng: np.random.Generator,
@@ -170,7 +178,7 @@ def perturb_camera(cam_from_world: np.ndarray, K: np.ndarray, max_px: float, rng
 
 def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
                 crop: tuple[int, int] | None = None, pose_noise_px: float = 0.0,
-                per_pixel_start: bool = False) -> dict:
+                per_pixel_start: bool = False, other_sources: int = 0) -> dict:
     """A random (reference, source) pair of one scene and a random constant initial depth (with
     per_pixel_start, a per-pixel one made from it and the labels by `pixel_start`).
 
@@ -181,6 +189,8 @@ def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
     pose_noise_px: the source camera handed to the network is off by up to this many pixels
     (`perturb_camera`); the visibility stays the true geometry's and "depth" (the labels) becomes
     `match_depth`, where the true match lies along the given camera's line.
+    other_sources: also up to this many of the scene's other views (images, K, pose-noised cameras), for
+    the multi-view correlation; drawn last, so the pair is the same without them.
     """
     n = len(views)
     r = 0 if ref_index is None else ref_index
@@ -205,6 +215,15 @@ def sample_pair(views, rng: np.random.Generator, ref_index: int | None = None,
         depth = match_depth(depth, K, vr.cam_from_world, vs.K, vs.cam_from_world, T_src)
         vis = vis & (depth > 0)
     start = pixel_start(depth, d0, rng) if per_pixel_start else d0
-    return dict(ref_image=np.ascontiguousarray(image), src_image=vs.image, K_ref=K, K_src=vs.K,
-                T_ref=vr.cam_from_world, T_src=T_src, depth=np.ascontiguousarray(depth, np.float32),
-                visible=vis, depth0=start)
+    out = dict(ref_image=np.ascontiguousarray(image), src_image=vs.image, K_ref=K, K_src=vs.K,
+               T_ref=vr.cam_from_world, T_src=T_src, depth=np.ascontiguousarray(depth, np.float32),
+               visible=vis, depth0=start)
+    if other_sources > 0:
+        # drawn after everything else, so a pair is the same with or without its other sources
+        rest = [i for i in range(n) if i not in (r, s)]
+        pick = [rest[i] for i in sorted(rng.permutation(len(rest))[:other_sources])]
+        out["other_images"] = [views[o].image for o in pick]
+        out["K_others"] = [views[o].K for o in pick]
+        out["T_others"] = [perturb_camera(views[o].cam_from_world, views[o].K, pose_noise_px, rng)
+                           if pose_noise_px > 0 else views[o].cam_from_world for o in pick]
+    return out

@@ -51,6 +51,9 @@ from dels_blender.core.weights_io import BUNDLED, load_weights, save_weights, we
 
 from .pairs import level_depths, make_batch, sample_pair
 
+# the search's figures of a step; a multi-view step (--multiview) logs them apart, with "_mv"
+SEARCH_FIGURES = ("acc", "epi<1px", "rel<2%")
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "checkpoint", "train_state.pt")
 LOG = os.path.join(HERE, "logs", "train.jsonl")
@@ -142,12 +145,13 @@ class ScenePool:
             self.executor.shutdown(wait=False, cancel_futures=True)
             self.executor, self.pending = None, []
 
-    def pairs(self, n: int, rng: np.random.Generator) -> list[dict]:
+    def pairs(self, n: int, rng: np.random.Generator, other_sources: int = 0) -> list[dict]:
         # one batch, one render scale: the whole sources of a batch are stacked
         first = self.scenes[int(rng.integers(len(self.scenes)))]
         same = [sc for sc in self.scenes if sc.views[0].image.shape == first.views[0].image.shape]
         return [sample_pair(same[int(rng.integers(len(same)))].views, rng, crop=(self.height, self.width),
-                            pose_noise_px=self.pose_noise_px, per_pixel_start=self.per_pixel_start)
+                            pose_noise_px=self.pose_noise_px, per_pixel_start=self.per_pixel_start,
+                            other_sources=other_sources)
                 for _ in range(n)]
 
 
@@ -186,18 +190,34 @@ def batch_features(net: DelsNet, batch: dict, refiner: bool = True) -> tuple[Vie
     return ViewFeatures.compute(net, batch["ref"], refiner), ViewFeatures.compute(net, batch["src"], refiner)
 
 
+def other_sources(net: DelsNet, batch: dict, levels) -> list[tuple[ViewFeatures, list]]:
+    """The batch's other sources (make_batch's "others") as the multi-view correlation takes them:
+    (their features, their lines per level), in one FPN pass (they are whole views of one size)."""
+    B, _, H, W = batch["ref"].shape
+    feats = ViewFeatures.compute(net, torch.cat([o["image"] for o in batch["others"]]), refiner=False)
+    out = []
+    for o in batch["others"]:
+        f, feats = feats.split(B)
+        out.append((f, level_lines(batch["K_ref"], o["K"], batch["T_ref"], o["T"], (H, W), batch["depth0"], levels)))
+    return out
+
+
 def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er: bool, train_c: bool,
                again: bool = False):
     """One optimisation step's losses (not yet backpropagated) and metrics. again=True: the second
-    search's own ER-Nets and C-Net (DelsNet.search_nets) on the frozen FPN's features."""
+    search's own ER-Nets and C-Net (DelsNet.search_nets) on the frozen FPN's features. A batch with
+    other sources (make_batch's "others") is searched with the multi-view correlation, as the
+    pipeline's multi-view candidates are (SearchOptions.multiview)."""
     B, _, H, W = batch["ref"].shape
     with torch.set_grad_enabled(train_er and not again):
         ref, src = batch_features(net, batch)
+        others = other_sources(net, batch, levels) if batch.get("others") else None
     lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W), batch["depth0"], levels)
     gt = level_depths(batch["depth"])
     vis = visible_at_levels(batch["visible"])
     with torch.set_grad_enabled(train_er):
-        res, conf = estimate_depth(net, ref, src, lines, opts, levels=levels, record=train_er, again=again)
+        res, conf = estimate_depth(net, ref, src, lines, opts, levels=levels, record=train_er, again=again,
+                                   others=others)
     out = {}
     loss = torch.zeros((), device=batch["ref"].device)
     if train_er:
@@ -498,6 +518,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--workers", type=int, default=0,
                     help="processes rendering scenes beside the steps (for a GPU run: a scene costs more than a "
                          "step there); refresh then swaps in up to --refresh-scenes finished scenes without waiting")
+    ap.add_argument("--multiview", type=float, default=0.0, metavar="SHARE",
+                    help="share of the steps searched with the multi-view correlation over the scene's other views "
+                         "(SearchOptions.multiview; 0: the paper's pairs only)")
     ap.add_argument("--refresh-scenes", type=int, default=1, help="new scenes per refresh")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=0)
@@ -575,13 +598,17 @@ def main(argv=None):
             levels = stage_levels(step) if not frozen_er else LEVELS
             train_er = not frozen_er
             train_c = levels[-1] == 0 and not (args.refiner_only or second)
-            batch = make_batch(pool.pairs(args.batch, rng), device)
+            # a share of the batches with the scene's other views: the multi-view correlation
+            mv = bool(args.multiview > 0 and not frozen_er and rng.uniform() < args.multiview)
+            batch = make_batch(pool.pairs(args.batch, rng, other_sources=args.views if mv else 0), device)
             if args.refiner_only:
                 loss, m = refiner_step(net, batch)
             elif second:
                 loss, m = train_step(net, batch, opts, LEVELS, True, True, again=True)
             else:
                 loss, m = train_step(net, batch, opts, levels, train_er, train_c)
+            if mv:   # logged apart: a multi-view step's figures are not a pair's
+                m = {k + ("_mv" if k in SEARCH_FIGURES else ""): v for k, v in m.items()}
             opt_er.zero_grad(set_to_none=True)
             opt_c.zero_grad(set_to_none=True)
             for opt in (opt_r, opt_a):
@@ -617,8 +644,8 @@ def main(argv=None):
                      second_search_step=state["second_search_step"], levels=list(levels), sec=round(dt, 2))
             hist.append(m)
             if done % 10 == 0:
-                keys = ["er_loss", "c_loss", "acc", "epi<1px", "rel<2%", "r_loss", "near", "epi<q_before",
-                        "epi<q_after"]
+                keys = ["er_loss", "c_loss", *SEARCH_FIGURES, *(k + "_mv" for k in SEARCH_FIGURES), "r_loss", "near",
+                        "epi<q_before", "epi<q_after"]
                 avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
                        if any(k in h for h in hist[-10:])}
                 line = dict(step=state["step"], cnet_step=state["cnet_step"], refiner_step=state["refiner_step"],

@@ -58,6 +58,41 @@ def test_train_step_on_a_cropped_reference(scene):
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.fpn.parameters() if p.dim() > 1)
 
 
+def test_train_step_with_the_other_sources_uses_the_multi_view_correlation(scene):
+    """sample_pair's other_sources: the scene's remaining view (not the reference, not the source), the pair
+    itself as without them; a batch with them is searched with the multi-view correlation, so its logits differ
+    from the pair's on the same batch, and the other source's features get gradient through it."""
+    import torch
+    from dels_blender.core.config import SearchOptions
+    from dels_blender.core.models import DelsNet, ModelConfig
+    from training.pairs import make_batch
+    from training.train import train_step
+    a = sample_pair(scene.views, np.random.default_rng(4), crop=(48, 64), pose_noise_px=2.0, other_sources=2)
+    b = sample_pair(scene.views, np.random.default_rng(4), crop=(48, 64), pose_noise_px=2.0)
+    assert all(np.array_equal(a[k], b[k]) for k in b if k != "depth0") and a["depth0"] == b["depth0"]
+    assert len(a["other_images"]) == 1   # 3 views: one left beside the reference and the source
+    used = [i for i, v in enumerate(scene.views) if np.array_equal(v.image, a["other_images"][0])]
+    src = [i for i, v in enumerate(scene.views) if np.array_equal(v.image, a["src_image"])]
+    assert used and src and used[0] not in (0, src[0])
+    assert not np.array_equal(a["T_others"][0], scene.views[used[0]].cam_from_world)   # its own pose noise
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig()).train()
+    batch = make_batch([a, a], "cpu")
+    assert batch["others"][0]["image"].shape == batch["src"].shape
+    pair = {k: v for k, v in batch.items() if k != "others"}
+    with torch.no_grad():
+        l_pair, _ = train_step(net, pair, SearchOptions(), (2, 1, 0), True, True)
+    other = batch["others"][0]["image"].requires_grad_(True)
+    loss, m = train_step(net, batch, SearchOptions(), (2, 1, 0), True, True)
+    assert torch.isfinite(loss) and 0 <= m["acc"] <= 1
+    assert abs(loss.item() - l_pair.item()) > 1e-4
+    loss.backward()
+    assert other.grad is not None and other.grad.abs().sum() > 0   # the loss reaches the other source's pixels
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.fpn.parameters() if p.dim() > 1)
+    # a batch whose pairs lack other sources is a pair batch
+    assert "others" not in make_batch([a, b], "cpu")
+
+
 def test_a_batch_comes_from_one_render_scale():
     from training.pairs import make_batch
     from training.train import ScenePool

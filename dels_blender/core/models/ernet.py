@@ -129,17 +129,18 @@ class LineLevel(nn.Module):
         G = self.groups
         corr = group_correlation(ref, s, G)
         if others:
-            count = inb.view(N, P, n).clone()
+            # out of place where autograd needs them: count (the products use it) and the quotients
+            count = inb.view(N, P, n)
             corr = [c * count for c in corr]   # zero where the sample left the image anyway
             for feat, grid, mk in others:
                 sk = sample_at_grid(feat, grid)
                 mk = mk.view(N, P, n)
                 for g, ck in enumerate(group_correlation(ref, sk, G)):
                     corr[g].addcmul_(ck, mk)
-                count += mk
+                count = count + mk
                 del sk
-            count.clamp_(min=1.0)
-            corr = [c.div_(count) for c in corr]
+            count = count.clamp(min=1.0)
+            corr = [c / count for c in corr]
         o = self.deform.out_channels
         w_def = self.deform.weight.view(o, C, n)
         w_cor = self.corr.weight.view(o, G, n)
