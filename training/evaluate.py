@@ -346,6 +346,8 @@ def main(argv=None):
                     help="one search per source from the constant initial depth (no second search from the first depth map)")
     ap.add_argument("--no-multiview", action="store_true",
                     help="each source searched on its pair alone (no multi-view candidates)")
+    ap.add_argument("--multiview-top-scale", action="store_true",
+                    help="the multi-view correlation at the ER-Net's top U-Net scale alone (session 29's), not at all three")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,
@@ -359,7 +361,7 @@ def main(argv=None):
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
     search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition,
                            refiner=not args.no_refiner, second_search=not args.no_second_search,
-                           multiview=not args.no_multiview)
+                           multiview=not args.no_multiview, multiview_all_scales=not args.multiview_top_scale)
     model = load_weights(args.weights, "cpu")
     fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion,
                            propagate=not args.no_propagation, plane_fill=not args.no_plane_fill,

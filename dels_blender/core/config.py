@@ -30,6 +30,9 @@ class SearchOptions:
     # response stays the pair's), and that candidate joins the pair's in the fusion; the second search keeps the
     # pairs (MODEL.md, Session 29)
     multiview: bool = True
+    # the multi-view correlation at the ER-Net's 1/2 and 1/4 U-Net scales too, not only its top scale (each at
+    # the pooled pixels' transfer, geometry.LineTransfer.pooled; MODEL.md, Session 35)
+    multiview_all_scales: bool = True
 
 
 ITERATION_PRESETS = {

@@ -60,13 +60,16 @@ def level_lines(K_ref: torch.Tensor, K_src: torch.Tensor, cam_ref: torch.Tensor,
 
 
 def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, again: bool = False,
-                       others: Optional[Sequence[tuple[ViewFeatures, Sequence[EpipolarLines]]]] = None):
+                       others: Optional[Sequence[tuple[ViewFeatures, Sequence[EpipolarLines]]]] = None,
+                       all_scales: bool = False):
     """ER-Net as the search's classifier for the pair (ref, src). others: the reference's other sources as
     (their features, their lines per level): the ER-Net's correlation is then averaged over all sources at
-    the depths its samples stand for (SearchOptions.multiview)."""
+    the depths its samples stand for (SearchOptions.multiview); at its top U-Net scale, and with all_scales
+    at the 1/2 and 1/4 scales too (SearchOptions.multiview_all_scales)."""
     ernets = net.search_nets(again)[0]
     ctx: dict[int, torch.Tensor] = {}  # reference context per level, constant over iterations
     transfers: dict[int, list[LineTransfer]] = {}   # per level, constant over iterations
+    pooled: dict[int, list[tuple[LineTransfer, LineTransfer]]] = {}   # the same at the U-Net's 1/2 and 1/4 scales
 
     def classify(level: int, L: EpipolarLines, E: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         ernet = ernets[level]
@@ -78,8 +81,22 @@ def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, again
             # where this line's samples land in each other source at this level
             if level not in transfers:
                 transfers[level] = [line_transfer(L, lines[level], f.pyr[level][0].shape[-2:]) for f, lines in others]
-            Es = torch.addcmul(E.unsqueeze(-1), delta.unsqueeze(-1), line_steps(device=E.device, dtype=E.dtype))
+            steps = line_steps(device=E.device, dtype=E.dtype)
+            Es = torch.addcmul(E.unsqueeze(-1), delta.unsqueeze(-1), steps)
             views = [(f.pyr[level][0], *t.grid(Es)) for (f, _), t in zip(others, transfers[level])]
+            if all_scales:
+                # the U-Net's 1/2 and 1/4 scales sample the pooled line, 2^s δ apart in this level's pixels
+                # (ERNet._down_line keeps δ in the pooled pixels): the pooled pixels' transfers at the pooled residual
+                if level not in pooled:
+                    halves = [t.pooled() for t in transfers[level]]
+                    pooled[level] = [(h, h.pooled()) for h in halves]
+                lower, Ep, dp = [], E, delta
+                for sc in (1, 2):
+                    Ep = F.avg_pool2d(Ep.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+                    dp = F.avg_pool2d(dp.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+                    Es = torch.addcmul(Ep.unsqueeze(-1), dp.unsqueeze(-1) * 2 ** sc, steps)
+                    lower.append([(f.pyr[level][sc], *tp[sc - 1].grid(Es)) for (f, _), tp in zip(others, pooled[level])])
+                return ernet(ref.pyr[level], src.pyr[level], center, L.dir, delta, ctx[level], views, lower)
         return ernet(ref.pyr[level], src.pyr[level], center, L.dir, delta, ctx[level], views)
     return classify
 
@@ -117,8 +134,9 @@ def estimate_depth(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, lines: Se
     paper's partitions, as measured in Session 25 (centring alone moved the split by -0.1 within 2 %).
     others: `network_classifier`'s (the multi-view correlation)."""
     centred = again and net.ernets_again is not None
-    res = dels_search(network_classifier(net, ref, src, again, others), lines, opts, levels=levels, record=record,
-                      cancel=cancel, on_iteration=on_iteration, centred=centred)
+    classify = network_classifier(net, ref, src, again, others, opts.multiview_all_scales)
+    res = dels_search(classify, lines, opts, levels=levels, record=record, cancel=cancel, on_iteration=on_iteration,
+                      centred=centred)
     if opts.refiner and net.refiner is not None and levels[-1] == 0:
         res = refine(net, ref, src, lines[0], res)
     return res, confidence(net, res, again)

@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 # Keep estimates this many pixels inside the valid part of the line (avoids d = 0 / d = inf).
 _T_MARGIN = 1e-3
@@ -140,6 +141,17 @@ class LineTransfer:
         ok &= f(self.valid)
         # finite for grid_sample; the mask, not the grid, keeps the points that do not count out
         return g.nan_to_num_(0.0).clamp_(-2.0, 2.0), ok.to(E.dtype)
+
+    def pooled(self) -> "LineTransfer":
+        """The transfer of the 2x2-pooled pixels (ceil, as ERNet._down_line pools a line): the coefficients'
+        means, which neighbouring pixels share up to their small differences, so that grid(pooled E) is, to
+        first order, the mean of the 2x2 pixels' grids; the valid residuals and pixels all four share."""
+        avg = lambda t: F.avg_pool2d(t.unsqueeze(1), 2, ceil_mode=True)[:, 0]   # noqa: E731
+        lo = F.max_pool2d(self.E_lo.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+        hi = -F.max_pool2d(-self.E_hi.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+        valid = -F.max_pool2d(-self.valid.unsqueeze(1).float(), 2, ceil_mode=True)[:, 0] > 0.5
+        return LineTransfer(*(avg(t) for t in (self.ax, self.bx, self.ay, self.by, self.c, self.e, self.z0,
+                                               self.z1)), lo, hi, valid & (lo < hi))
 
 
 def line_transfer(Lj: "EpipolarLines", Lk: "EpipolarLines", size_k: tuple[int, int]) -> LineTransfer:

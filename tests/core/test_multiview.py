@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from dels_blender.core import pipeline
 from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
@@ -64,6 +65,62 @@ def test_the_line_transfer_puts_each_sample_where_the_other_source_sees_it():
         Lt = epipolar_lines(K, K, turned, H, W, torch.tensor([1.0]))
         six = La.depth_to_residual(torch.full((1, H, W), 6.0)).unsqueeze(-1)
         assert Lt.valid.any() and line_transfer(La, Lt, (H, W)).grid(six)[1].sum() == 0
+
+
+def test_the_pooled_transfer_is_the_mean_of_its_four_pixels_transfers():
+    """LineTransfer.pooled() at the 2x2-pooled residual lands where the four pixels' own transfers land on
+    average (to well under a pixel of source k; ceil pooling, so odd sizes too)."""
+    rng = np.random.default_rng(7)
+    W, H = 63, 47
+    for trial in range(4):
+        K, (ra, rb) = _cameras(rng, W, H, 2)
+        La = epipolar_lines(K, K, ra, H, W, torch.tensor([6.0]))
+        Lb = epipolar_lines(K, K, rb, H, W, torch.tensor([6.0]))
+        t = line_transfer(La, Lb, (H, W))
+        # a smooth surface: a slanted plane's depths, as residuals on a's lines, and 25 samples 1 px apart
+        yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+        E = La.clamp_residual(La.depth_to_residual((5.0 + 0.02 * xx + 0.01 * yy)[None]))
+        steps = line_steps()
+        g, ok = t.grid(E.unsqueeze(-1) + 2 * steps)
+        n = steps.numel()
+        mean = F.avg_pool2d(g.view(1, H, W, 2 * n).permute(0, 3, 1, 2), 2, ceil_mode=True).permute(0, 2, 3, 1)
+        all_ok = -F.max_pool2d(-ok.permute(0, 3, 1, 2), 2, ceil_mode=True).permute(0, 2, 3, 1) > 0
+        p = t.pooled()
+        assert p.ax.shape == (1, (H + 1) // 2, (W + 1) // 2)
+        Ep = F.avg_pool2d(E.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+        gp, okp = p.grid(Ep.unsqueeze(-1) + 2 * steps)
+        both = all_ok & (okp > 0)
+        assert both.float().mean() > 0.3
+        err = ((gp.view(*gp.shape[:3], -1) - mean) * 0.5 * torch.tensor([W, H] * n)).view(*gp.shape).norm(dim=-1)
+        e = err[both]   # second order: where E varies within the block, the map's curvature over ±12 px
+        assert e.median() < 0.01 and e.max() < 0.5, (e.median(), e.max())
+
+
+def test_the_er_net_averages_its_lower_scales_correlation_too():
+    """ERNet.forward(lower=...): a copy of the source's own features at its own pooled line's points changes
+    nothing at any scale; other features there change the logits."""
+    from dels_blender.core.models.ernet import ERNet
+    torch.manual_seed(5)
+    net = ERNet(8).eval()
+    ref, center, direction, delta, _ = _line_inputs(H=16, W=12)
+    src = torch.nn.functional.normalize(torch.randn(1, 8, 14, 18), dim=1)
+    rp, sp = ERNet.pyramid(ref), ERNet.pyramid(src)
+    other = ERNet.pyramid(torch.randn(1, 8, 14, 18))
+    scales, c, d, dl = [], center, direction, delta
+    for sc in (1, 2):
+        c, d, dl = ERNet._down_line(c, d, dl)
+        Hs, Ws = sp[sc].shape[-2:]
+        pts = (c.permute(0, 2, 3, 1).unsqueeze(3)
+               + d.permute(0, 2, 3, 1).unsqueeze(3) * (dl.unsqueeze(-1) * line_steps()).unsqueeze(-1))
+        grid = pts * torch.tensor([2.0 / Ws, 2.0 / Hs]) - 1.0   # as sample_along_line normalises
+        inside = ((grid.abs() < 1.0).all(-1)).float()
+        scales.append((grid.contiguous(), inside))
+    with torch.no_grad():
+        base = net(rp, sp, center, direction, delta)
+        same = net(rp, sp, center, direction, delta, lower=[[(sp[s + 1], g, m)] for s, (g, m) in enumerate(scales)])
+        diff = net(rp, sp, center, direction, delta, lower=[[(other[s + 1], g, m)] for s, (g, m) in enumerate(scales)])
+    assert torch.allclose(same, base, atol=1e-4), (same - base).abs().max()
+    assert not torch.allclose(diff, base, atol=1e-3)
 
 
 def _line_inputs(seed=3, H=12, W=10):

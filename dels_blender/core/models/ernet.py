@@ -228,17 +228,19 @@ class ERNet(nn.Module):
     def context(self, ref_pyr) -> torch.Tensor:
         return self.ctx0(ref_pyr[0])
 
-    def forward(self, ref_pyr, src_pyr, center, direction, delta, ctx=None, others=None):
-        """others: `LineLevel.forward`'s, for the top scale (None: the paper's single pair)."""
+    def forward(self, ref_pyr, src_pyr, center, direction, delta, ctx=None, others=None, lower=None):
+        """others: `LineLevel.forward`'s, for the top scale (None: the paper's single pair). lower: the same
+        for the U-Net scales 1/2 and 1/4, as [others at 1/2, others at 1/4] (None: those scales stay the pair's)."""
         r0, r1, r2 = ref_pyr
         s0, s1, s2 = src_pyr
+        o1, o2 = lower if lower else (None, None)
         ctx = self.context(ref_pyr) if ctx is None else ctx
         l0, profile0 = self.line0(r0, s0, center, direction, delta, others)
         x0 = self.enc0(self.act(l0 + ctx))
         c1, d1, dl1 = self._down_line(center, direction, delta)
-        x1 = self.enc1(self.act(self.line1(r1, s1, c1, d1, dl1)[0] + self.down1(x0)))
+        x1 = self.enc1(self.act(self.line1(r1, s1, c1, d1, dl1, o1)[0] + self.down1(x0)))
         c2, d2, dl2 = self._down_line(c1, d1, dl1)
-        x2 = self.enc2(self.act(self.line2(r2, s2, c2, d2, dl2)[0] + self.down2(x1)))
+        x2 = self.enc2(self.act(self.line2(r2, s2, c2, d2, dl2, o2)[0] + self.down2(x1)))
         y1 = self.dec1(torch.cat([F.interpolate(x2, size=x1.shape[-2:], mode="nearest"), x1], 1))
         y0 = self.dec0(self.act(F.interpolate(self.up0(y1), size=x0.shape[-2:], mode="nearest") + x0))
         # the correlation profile [B, H, W, n] pooled per partition -> [B, K, H, W] channels last
