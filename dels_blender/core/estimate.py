@@ -84,20 +84,20 @@ def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, again
             steps = line_steps(device=E.device, dtype=E.dtype)
             Es = torch.addcmul(E.unsqueeze(-1), delta.unsqueeze(-1), steps)
             views = [(f.pyr[level][0], *t.grid(Es)) for (f, _), t in zip(others, transfers[level])]
-            if all_scales:
-                # the U-Net's 1/2 and 1/4 scales sample the pooled line, 2^s δ apart in this level's pixels
-                # (ERNet._down_line keeps δ in the pooled pixels): the pooled pixels' transfers at the pooled residual
-                if level not in pooled:
-                    halves = [t.pooled() for t in transfers[level]]
-                    pooled[level] = [(h, h.pooled()) for h in halves]
-                lower, Ep, dp = [], E, delta
-                for sc in (1, 2):
-                    Ep = F.avg_pool2d(Ep.unsqueeze(1), 2, ceil_mode=True)[:, 0]
-                    dp = F.avg_pool2d(dp.unsqueeze(1), 2, ceil_mode=True)[:, 0]
-                    Es = torch.addcmul(Ep.unsqueeze(-1), dp.unsqueeze(-1) * 2 ** sc, steps)
-                    lower.append([(f.pyr[level][sc], *tp[sc - 1].grid(Es)) for (f, _), tp in zip(others, pooled[level])])
-                return ernet(ref.pyr[level], src.pyr[level], center, L.dir, delta, ctx[level], views, lower)
-        return ernet(ref.pyr[level], src.pyr[level], center, L.dir, delta, ctx[level], views)
+        lower = None
+        if others and all_scales:
+            # the U-Net's 1/2 and 1/4 scales sample the pooled line, 2^s δ apart in this level's pixels
+            # (ERNet._down_line keeps δ in the pooled pixels): the pooled pixels' transfers at the pooled residual
+            if level not in pooled:
+                halves = [t.pooled() for t in transfers[level]]
+                pooled[level] = [(h, h.pooled()) for h in halves]
+            lower, Ep, dp = [], E, delta
+            for sc in (1, 2):
+                Ep = F.avg_pool2d(Ep.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+                dp = F.avg_pool2d(dp.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+                Es = torch.addcmul(Ep.unsqueeze(-1), dp.unsqueeze(-1) * 2 ** sc, steps)
+                lower.append([(f.pyr[level][sc], *tp[sc - 1].grid(Es)) for (f, _), tp in zip(others, pooled[level])])
+        return ernet(ref.pyr[level], src.pyr[level], center, L.dir, delta, ctx[level], views, lower)
     return classify
 
 

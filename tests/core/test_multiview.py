@@ -27,6 +27,12 @@ def _cameras(rng, W=64, H=48, n=3):
     return K, rels
 
 
+def _two_sources(rng, W, H):
+    """Two random sources' cameras around the reference and the reference's lines in each, from 6 m."""
+    K, (ra, rb) = _cameras(rng, W, H, 2)
+    return K, (ra, rb), epipolar_lines(K, K, ra, H, W, torch.tensor([6.0])), epipolar_lines(K, K, rb, H, W, torch.tensor([6.0]))
+
+
 def test_the_line_transfer_puts_each_sample_where_the_other_source_sees_it():
     """line_transfer(Lj, Lk).grid(E) is, in grid_sample's coordinates of source k, the projection of the point
     at residual E on source j's line; into source j itself it is the line's own point. Points behind a
@@ -34,9 +40,7 @@ def test_the_line_transfer_puts_each_sample_where_the_other_source_sees_it():
     rng = np.random.default_rng(4)
     W, H = 64, 48
     for trial in range(6):
-        K, (ra, rb) = _cameras(rng, W, H, 2)
-        La = epipolar_lines(K, K, ra, H, W, torch.tensor([6.0]))
-        Lb = epipolar_lines(K, K, rb, H, W, torch.tensor([6.0]))
+        K, (ra, rb), La, Lb = _two_sources(rng, W, H)
         depth = torch.empty(1, H, W, 5).uniform_(3.0, 12.0)
         E = torch.stack([La.depth_to_residual(depth[..., i]) for i in range(5)], -1)
         to_px = lambda g: (g + 1.0) * 0.5 * torch.tensor([W, H], dtype=g.dtype)   # noqa: E731
@@ -73,9 +77,7 @@ def test_the_pooled_transfer_is_the_mean_of_its_four_pixels_transfers():
     rng = np.random.default_rng(7)
     W, H = 63, 47
     for trial in range(4):
-        K, (ra, rb) = _cameras(rng, W, H, 2)
-        La = epipolar_lines(K, K, ra, H, W, torch.tensor([6.0]))
-        Lb = epipolar_lines(K, K, rb, H, W, torch.tensor([6.0]))
+        K, (ra, rb), La, Lb = _two_sources(rng, W, H)
         t = line_transfer(La, Lb, (H, W))
         # a smooth surface: a slanted plane's depths, as residuals on a's lines, and 25 samples 1 px apart
         yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
