@@ -10,7 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from .config import SearchOptions
-from .geometry import EpipolarLines, LineTransfer, epipolar_lines, line_transfer, relative_pose, scale_intrinsics
+from .geometry import (EpipolarLines, LineTransfer, epipolar_lines, line_transfer, mean_pool2, relative_pose,
+                       scale_intrinsics)
 from .models import DelsNet, ERNet
 from .models.ernet import line_steps
 from .search import SearchResult, dels_search, finish
@@ -93,8 +94,7 @@ def network_classifier(net: DelsNet, ref: ViewFeatures, src: ViewFeatures, again
                 pooled[level] = [(h, h.pooled()) for h in halves]
             lower, Ep, dp = [], E, delta
             for sc in (1, 2):
-                Ep = F.avg_pool2d(Ep.unsqueeze(1), 2, ceil_mode=True)[:, 0]
-                dp = F.avg_pool2d(dp.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+                Ep, dp = mean_pool2(Ep), mean_pool2(dp)
                 Es = torch.addcmul(Ep.unsqueeze(-1), dp.unsqueeze(-1) * 2 ** sc, steps)
                 lower.append([(f.pyr[level][sc], *tp[sc - 1].grid(Es)) for (f, _), tp in zip(others, pooled[level])])
         return ernet(ref.pyr[level], src.pyr[level], center, L.dir, delta, ctx[level], views, lower)

@@ -101,6 +101,12 @@ class EpipolarLines:
         return (d_far - d_near).abs()
 
 
+def mean_pool2(t: torch.Tensor) -> torch.Tensor:
+    """A [B, H, W] map's 2x2 means, ceil pooling (odd sizes keep their last row and column), as
+    ERNet._down_line pools the line at the U-Net's lower scales."""
+    return F.avg_pool2d(t.unsqueeze(1), 2, ceil_mode=True)[:, 0]
+
+
 @dataclass
 class LineTransfer:
     """Where the points of one source's epipolar lines land in another source's image.
@@ -146,12 +152,11 @@ class LineTransfer:
         """The transfer of the 2x2-pooled pixels (ceil, as ERNet._down_line pools a line): the coefficients'
         means, which neighbouring pixels share up to their small differences, so that grid(pooled E) is, to
         first order, the mean of the 2x2 pixels' grids; the valid residuals and pixels all four share."""
-        avg = lambda t: F.avg_pool2d(t.unsqueeze(1), 2, ceil_mode=True)[:, 0]   # noqa: E731
         lo = F.max_pool2d(self.E_lo.unsqueeze(1), 2, ceil_mode=True)[:, 0]
         hi = -F.max_pool2d(-self.E_hi.unsqueeze(1), 2, ceil_mode=True)[:, 0]
         valid = -F.max_pool2d(-self.valid.unsqueeze(1).float(), 2, ceil_mode=True)[:, 0] > 0.5
-        return LineTransfer(*(avg(t) for t in (self.ax, self.bx, self.ay, self.by, self.c, self.e, self.z0,
-                                               self.z1)), lo, hi, valid & (lo < hi))
+        coeffs = (self.ax, self.bx, self.ay, self.by, self.c, self.e, self.z0, self.z1)
+        return LineTransfer(*(mean_pool2(t) for t in coeffs), lo, hi, valid & (lo < hi))
 
 
 def line_transfer(Lj: "EpipolarLines", Lk: "EpipolarLines", size_k: tuple[int, int]) -> LineTransfer:
