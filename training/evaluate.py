@@ -172,6 +172,10 @@ def filtered_scores(views, gts: dict, beta: float, gt_points: np.ndarray) -> dic
         per_view.append(depth_metrics(depth, gt_r))
         est_pts.append(backproject_world(depth, vr.K, vr.cam_from_world, (depth > 0) & (gt_r > 0)))
     out = summarize(per_view)
+    # each reference's own figures, to tell where a set is won and lost (summarize leaves lists out)
+    out["per_view"] = [dict(name=vr.name, **{k: round(float(v), 4) for k, v in m.items()
+                                             if k in ("ca<2%", "ca<5%", "compl", "AbsRel")})
+                       for vr, m in zip(views, per_view)]
     med = float(np.median(np.concatenate([g[g > 0] for g in gts.values()])))
     E = np.concatenate(est_pts)
     for pct in (1, 2):

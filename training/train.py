@@ -53,6 +53,8 @@ from .pairs import level_depths, make_batch, sample_pair
 
 # the search's figures of a step; a multi-view step (--multiview) logs them apart, with "_mv"
 SEARCH_FIGURES = ("acc", "epi<1px", "rel<2%")
+# the refiner's figures of a --refiner-only step, logged apart the same way
+REFINER_FIGURES = ("r_loss", "near", "epi<q_before", "epi<q_after")
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "checkpoint", "train_state.pt")
@@ -246,7 +248,9 @@ def train_step(net: DelsNet, batch: dict, opts: SearchOptions, levels, train_er:
 
 def refiner_step(net: DelsNet, batch: dict):
     """One step's refiner loss (not yet backpropagated) and metrics: the search and the features
-    frozen (no gradient), the refiner trained on the search's own level-0 estimates."""
+    frozen (no gradient), the refiner trained on the search's own level-0 estimates. A batch with
+    other sources is searched with the multi-view correlation, as the pipeline's multi-view
+    candidates are, whose estimates the refiner then moves on the pair's features as it does there."""
     B, _, H, W = batch["ref"].shape
     opts = SearchOptions(refiner=False)  # the paper's inference iterations: the estimates it will refine
     with torch.no_grad():
@@ -257,7 +261,8 @@ def refiner_step(net: DelsNet, batch: dict):
     with torch.no_grad():
         lines = level_lines(batch["K_ref"], batch["K_src"], batch["T_ref"], batch["T_src"], (H, W),
                             batch["depth0"], LEVELS)
-        res, _ = estimate_depth(net, ref, src, lines, opts)
+        others = other_sources(net, batch, LEVELS) if batch.get("others") else None
+        res, _ = estimate_depth(net, ref, src, lines, opts, others=others)
         L = lines[0]
         gt = batch["depth"]
         E_gt = L.depth_to_residual(gt.clamp_min(1e-12))
@@ -520,7 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "step there); refresh then swaps in up to --refresh-scenes finished scenes without waiting")
     ap.add_argument("--multiview", type=float, default=0.0, metavar="SHARE",
                     help="share of the steps searched with the multi-view correlation over the scene's other views "
-                         "(SearchOptions.multiview; 0: the paper's pairs only)")
+                         "(SearchOptions.multiview; 0: the paper's pairs only); with --refiner-only the refiner "
+                         "learns that search's estimates in that share of its steps")
     ap.add_argument("--refresh-scenes", type=int, default=1, help="new scenes per refresh")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=0)
@@ -599,7 +605,8 @@ def main(argv=None):
             train_er = not frozen_er
             train_c = levels[-1] == 0 and not (args.refiner_only or second)
             # a share of the batches with the scene's other views: the multi-view correlation
-            mv = bool(args.multiview > 0 and not frozen_er and rng.uniform() < args.multiview)
+            # (a refiner-only run: the estimates of the multi-view search, which the refiner also moves in the pipeline)
+            mv = bool(args.multiview > 0 and (not frozen_er or args.refiner_only) and rng.uniform() < args.multiview)
             batch = make_batch(pool.pairs(args.batch, rng, other_sources=args.views if mv else 0), device)
             if args.refiner_only:
                 loss, m = refiner_step(net, batch)
@@ -608,7 +615,7 @@ def main(argv=None):
             else:
                 loss, m = train_step(net, batch, opts, levels, train_er, train_c)
             if mv:   # logged apart: a multi-view step's figures are not a pair's
-                m = {k + ("_mv" if k in SEARCH_FIGURES else ""): v for k, v in m.items()}
+                m = {k + ("_mv" if k in SEARCH_FIGURES + REFINER_FIGURES else ""): v for k, v in m.items()}
             opt_er.zero_grad(set_to_none=True)
             opt_c.zero_grad(set_to_none=True)
             for opt in (opt_r, opt_a):
@@ -644,8 +651,8 @@ def main(argv=None):
                      second_search_step=state["second_search_step"], levels=list(levels), sec=round(dt, 2))
             hist.append(m)
             if done % 10 == 0:
-                keys = ["er_loss", "c_loss", *SEARCH_FIGURES, *(k + "_mv" for k in SEARCH_FIGURES), "r_loss", "near",
-                        "epi<q_before", "epi<q_after"]
+                keys = ["er_loss", "c_loss", *SEARCH_FIGURES, *(k + "_mv" for k in SEARCH_FIGURES), *REFINER_FIGURES,
+                        *(k + "_mv" for k in REFINER_FIGURES)]
                 avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
                        if any(k in h for h in hist[-10:])}
                 line = dict(step=state["step"], cnet_step=state["cnet_step"], refiner_step=state["refiner_step"],

@@ -1,6 +1,7 @@
 """The evaluation's β sweep scores exactly what a run at that β would give."""
 import json
 
+import numpy as np
 import pytest
 
 from dels_blender.core.config import DelsConfig, FusionOptions
@@ -31,6 +32,9 @@ def test_a_swept_beta_equals_a_run_at_that_beta(sample):
     # the raw depth keeps every estimate; a stricter filter keeps fewer
     assert swept["by_beta"]["0"]["compl"] >= swept["compl"] >= swept["by_beta"]["0.3"]["compl"]
     assert swept["by_beta"]["0"]["compl"] > swept["by_beta"]["0.3"]["compl"]
+    # each reference's own figures, whose mean is the headline figure
+    assert [r["name"] for r in swept["per_view"]] == list(gts)[:2]
+    assert np.mean([r["ca<2%"] for r in swept["per_view"]]) == pytest.approx(swept["ca<2%"], abs=1e-4)
     # the per-source figures do not depend on β
     assert swept["src_epi<1px"] == pytest.approx(direct["src_epi<1px"], abs=1e-9)
 

@@ -93,6 +93,29 @@ def test_train_step_with_the_other_sources_uses_the_multi_view_correlation(scene
     assert "others" not in make_batch([a, b], "cpu")
 
 
+def test_refiner_step_with_the_other_sources_refines_the_multi_view_search(scene):
+    """--refiner-only --multiview: a batch with other sources gives the refiner the multi-view search's estimates
+    (the pipeline's multi-view candidates), so its loss differs from the pair's on the same batch, and only the
+    refiner gets gradient."""
+    import torch
+    from dels_blender.core.models import DelsNet, ModelConfig
+    from training.pairs import make_batch
+    from training.train import refiner_step
+    a = sample_pair(scene.views, np.random.default_rng(4), crop=(48, 64), pose_noise_px=0.0, other_sources=2)
+    torch.manual_seed(0)
+    net = DelsNet(ModelConfig(refiner_width=8)).eval()
+    net.refiner.train()
+    batch = make_batch([a, a], "cpu")
+    pair = {k: v for k, v in batch.items() if k != "others"}
+    l_pair, m_pair = refiner_step(net, pair)
+    loss, m = refiner_step(net, batch)
+    assert torch.isfinite(loss) and 0 <= m["near"] <= 1
+    assert abs(loss.item() - l_pair.item()) > 1e-6 or m["near"] != m_pair["near"]
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.refiner.parameters())
+    assert all(p.grad is None for n, p in net.named_parameters() if not n.startswith("refiner."))
+
+
 def test_a_batch_comes_from_one_render_scale():
     from training.pairs import make_batch
     from training.train import ScenePool
