@@ -55,6 +55,8 @@ from .pairs import level_depths, make_batch, sample_pair
 SEARCH_FIGURES = ("acc", "epi<1px", "rel<2%")
 # the refiner's figures of a --refiner-only step, logged apart the same way
 REFINER_FIGURES = ("r_loss", "near", "epi<q_before", "epi<q_after")
+# the figures a multi-view step logs apart
+STEP_FIGURES = SEARCH_FIGURES + REFINER_FIGURES
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "checkpoint", "train_state.pt")
@@ -615,7 +617,7 @@ def main(argv=None):
             else:
                 loss, m = train_step(net, batch, opts, levels, train_er, train_c)
             if mv:   # logged apart: a multi-view step's figures are not a pair's
-                m = {k + ("_mv" if k in SEARCH_FIGURES + REFINER_FIGURES else ""): v for k, v in m.items()}
+                m = {k + ("_mv" if k in STEP_FIGURES else ""): v for k, v in m.items()}
             opt_er.zero_grad(set_to_none=True)
             opt_c.zero_grad(set_to_none=True)
             for opt in (opt_r, opt_a):
@@ -651,8 +653,7 @@ def main(argv=None):
                      second_search_step=state["second_search_step"], levels=list(levels), sec=round(dt, 2))
             hist.append(m)
             if done % 10 == 0:
-                keys = ["er_loss", "c_loss", *SEARCH_FIGURES, *(k + "_mv" for k in SEARCH_FIGURES), *REFINER_FIGURES,
-                        *(k + "_mv" for k in REFINER_FIGURES)]
+                keys = ["er_loss", "c_loss", *STEP_FIGURES, *(k + "_mv" for k in STEP_FIGURES)]
                 avg = {k: round(float(np.mean([h[k] for h in hist[-10:] if k in h])), 4) for k in keys
                        if any(k in h for h in hist[-10:])}
                 line = dict(step=state["step"], cnet_step=state["cnet_step"], refiner_step=state["refiner_step"],
