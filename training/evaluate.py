@@ -273,12 +273,12 @@ def synth_as_scene(sc, width: int, height: int):
     return Scene(vs, pairs={vs[0].name: [v.name for v in vs[1:]]})
 
 
-def validation_scenes(n: int, width: int, height: int, views: int = 5, with_sky: bool = False):
-    """The first n scenes of the fixed validation split, as (Scene, {name: depth}), or with_sky as
-    (Scene, {name: depth}, {name: sky mask}) (the far sky dome of outdoor scenes: a real surface
-    in the renders, but one no real depth sensor or scan gives ground truth for)."""
+def validation_scenes(n: int, width: int, height: int, views: int = 5, with_sky: bool = False, first: int = 0):
+    """n scenes of the fixed validation split from its scene `first` on, as (Scene, {name: depth}), or
+    with_sky as (Scene, {name: depth}, {name: sky mask}) (the far sky dome of outdoor scenes: a real
+    surface in the renders, but one no real depth sensor or scan gives ground truth for)."""
     from training.synth import VALIDATION_SEEDS, make_scene
-    for seed in list(VALIDATION_SEEDS)[:n]:
+    for seed in list(VALIDATION_SEEDS)[first:first + n]:
         sc = make_scene(seed, num_views=views, width=width, height=height)
         scene = synth_as_scene(sc, width, height)
         names = scene.names()
@@ -321,6 +321,9 @@ def main(argv=None):
     from dels_blender.core.weights_io import load_weights
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--val", type=int, default=0, help="number of synthetic validation scenes")
+    ap.add_argument("--val-first", type=int, default=0,
+                    help="skip the split's first scenes (--val 16 --val-first 8: scenes 8-23), so a larger "
+                         "split can be scored beside an earlier run of the first ones")
     ap.add_argument("--val-size", default="640x480")
     ap.add_argument("--scene", help="folder with sparse/, images/, depth_gt/")
     ap.add_argument("--refs", help="comma-separated references (default: those of pairs.txt, else all)")
@@ -373,25 +376,37 @@ def main(argv=None):
     report = {}
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
-        rows, shares = [], []
-        for scene, gts, sky in validation_scenes(args.val, w, h, with_sky=True):
+        from dels_blender.core.errors import DelsError
+        rows, shares, indices, refused = [], [], [], {}
+        for index, (scene, gts, sky) in enumerate(validation_scenes(args.val, w, h, with_sky=True, first=args.val_first),
+                                                  args.val_first):
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
                              refs=list(gts), search=search, fusion=fusion, refine_cameras=args.refine_cameras)
             flat = {n: flat_pixels(scene.view(n).image) & ~sky[n] for n in gts}
             subsets = {"without_sky": {n: np.where(sky[n], 0, d).astype(d.dtype) for n, d in gts.items()},
                        "textured": {n: np.where(sky[n] | flat[n], 0, d).astype(d.dtype) for n, d in gts.items()}}
-            rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas, gt_subsets=subsets))
+            try:
+                rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas, gt_subsets=subsets))
+            except DelsError as e:
+                # a scene the pipeline refuses (before session 38's start-depth fallback: parallel axes and no
+                # sparse points, 5 of scenes 8-23) is listed, not scored
+                print(f"validation scene {index} refused: {e}", file=sys.stderr)
+                refused[index] = str(e)
+                continue
+            indices.append(index)
             shares.append({k: float(np.mean([(m[n] & (d > 0)).sum() / max((d > 0).sum(), 1) for n, d in gts.items()]))
                            for k, m in (("sky_share", sky), ("flat_share", flat))})
         report["validation"] = summarize(rows)
         report["validation"]["scenes"] = len(rows)
+        report["validation"]["first_scene"] = args.val_first
+        report["validation"]["refused"] = refused
         report["validation"].update(summarize(shares))
         # where the split is won and lost: each scene's headline figures, in the split's order
         report["validation"]["per_scene"] = [
-            dict({k: round(r[k], 4) for k in ("ca<2%", "ca<5%", "compl", "F@1%", "src_epi<1px", "src_px_per_2%")},
+            dict({"scene": i}, **{k: round(r[k], 4) for k in ("ca<2%", "ca<5%", "compl", "F@1%", "src_epi<1px", "src_px_per_2%")},
                  **{k: round(v, 4) for k, v in sh.items()},
                  **{f"ca<2% {label.replace('_', ' ')}": round(r[label]["ca<2%"], 4) for label in ("without_sky", "textured")})
-            for r, sh in zip(rows, shares)]
+            for i, r, sh in zip(indices, rows, shares)]
     if args.scene:
         scene, gts = load_folder(args.scene)
         refs = args.refs.split(",") if args.refs else default_references(scene)

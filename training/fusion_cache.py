@@ -136,7 +136,7 @@ def main(argv=None):
         t = time.time()
         try:
             p = cache_scene(i, net, args.out, device=args.device, split=args.split)
-        except DelsError as e:  # e.g. parallel axes and no sparse points: the pipeline refuses it too
+        except DelsError as e:  # a scene the pipeline refuses (before session 38: parallel axes and no sparse points)
             print(f"scene {i} skipped: {e}", flush=True)
             continue
         print(f"{p} {time.time() - t:.1f} s", flush=True)

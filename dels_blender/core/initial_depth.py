@@ -7,10 +7,16 @@ In order of preference:
 3. View.depth_range from the input format (MVSNet cam files), its mean;
 4. the depth in this view of the point closest to all cameras' optical axes in the least-squares
    sense, sum_i (I - d_i d_i^T) X = sum_i (I - d_i d_i^T) c_i (object-centred captures such as
-   `middlebury_*`); DelsError when the axes are (nearly) parallel or the point is behind the view.
+   `middlebury_*`);
+5. where the axes are (nearly) parallel or meet behind the view: BASELINE_MULTIPLE times the median
+   distance from the view's centre to its nearest other centres, with a warning. The search does not
+   need a close start (on the validation split a start at a fifth of the median depth scores as the
+   median itself: MODEL.md, Session 38), and captures put their cameras about a tenth of the scene's
+   depth apart (the generator: 2-60 %). DelsError only for a single camera or one shared centre.
 """
 from __future__ import annotations
 
+import logging
 from typing import Optional
 
 import numpy as np
@@ -18,9 +24,14 @@ import numpy as np
 from .errors import DelsError
 from .scene import Scene, View
 
+log = logging.getLogger("dels_blender")
+
 # smallest / largest eigenvalue of sum_i (I - d_i d_i^T) below which the axes count as parallel
 # (two cameras: tan^2(angle / 2), i.e. about 3.6 degrees between their axes)
 MIN_AXES_CONDITION = 1e-3
+# the start depth for parallel axes, in multiples of the distance to the nearest cameras
+BASELINE_MULTIPLE = 10.0
+BASELINE_NEIGHBOURS = 4
 
 
 def sparse_depth_range(view: View) -> Optional[tuple[float, float]]:
@@ -52,8 +63,9 @@ def axes_closest_point(views: list[View]) -> np.ndarray:
     return np.linalg.solve(A, b)
 
 
-def initial_depth(view: View, scene: Scene, depth_hint: Optional[float] = None) -> float:
-    """Initial constant depth (in the model's units) for `view` as the reference."""
+def initial_depth(view: View, scene: Scene, depth_hint: Optional[float] = None, warn: bool = True) -> float:
+    """Initial constant depth (in the model's units) for `view` as the reference; warn=False leaves the
+    warning of the baseline guess (5. above) to the caller that starts a search from it."""
     rng = sparse_depth_range(view)
     if rng is not None:
         return 0.5 * (rng[0] + rng[1])
@@ -64,9 +76,32 @@ def initial_depth(view: View, scene: Scene, depth_hint: Optional[float] = None) 
     if view.depth_range is not None and view.depth_range[1] > 0:
         lo, hi = view.depth_range
         return 0.5 * (max(float(lo), 0.0) + float(hi))
-    X = axes_closest_point(scene.views)
-    z = float((view.R @ X + view.t)[2])
-    if not np.isfinite(z) or z <= 0:
-        raise DelsError(f"cannot guess the scene depth for '{view.name}': the point the cameras "
-                        "look at is behind it and there are no sparse points; give a depth hint")
+    if len(scene.views) < 2:
+        raise DelsError("cannot guess the scene depth from a single camera without sparse "
+                        "points; give a depth hint")
+    try:
+        X = axes_closest_point(scene.views)
+        z = float((view.R @ X + view.t)[2])
+        if np.isfinite(z) and z > 0:
+            return z
+        why = "the point the cameras look at is behind it"
+    except DelsError:
+        why = "the cameras' optical axes are (nearly) parallel"
+    z = BASELINE_MULTIPLE * baseline(view, scene)
+    if warn:
+        log.warning("'%s': %s and there are no sparse points, so the search starts at %.4g (%g times the distance "
+                    "to the nearest cameras); give a depth hint if the scene is far nearer or farther",
+                    view.name, why, z, BASELINE_MULTIPLE)
     return z
+
+
+def baseline(view: View, scene: Scene) -> float:
+    """Median distance from the view's centre to the BASELINE_NEIGHBOURS nearest other camera centres;
+    DelsError when they all coincide with it (no depth can be triangulated)."""
+    c = view.projection_center()
+    d = np.sort([np.linalg.norm(v.projection_center() - c) for v in scene.views if v.name != view.name])
+    b = float(np.median(d[:BASELINE_NEIGHBOURS])) if len(d) else 0.0
+    if not np.isfinite(b) or b <= 1e-12 * max(1.0, float(np.linalg.norm(c))):
+        raise DelsError(f"cannot guess the scene depth for '{view.name}': the cameras share one centre "
+                        "and there are no sparse points; give a depth hint")
+    return b

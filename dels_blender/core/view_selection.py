@@ -55,7 +55,7 @@ def _scene_depth(ref: View, scene: Scene) -> float:
     from .initial_depth import initial_depth
 
     try:
-        d = initial_depth(ref, scene)
+        d = initial_depth(ref, scene, warn=False)
         if np.isfinite(d) and d > 0:
             return float(d)
     except DelsError:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dels_blender.core.errors import DelsError
-from dels_blender.core.initial_depth import axes_closest_point, initial_depth
+from dels_blender.core.initial_depth import axes_closest_point, baseline, initial_depth
 from dels_blender.core.io.colmap import read_colmap
 from dels_blender.core.scene import Scene, View
 
@@ -97,15 +97,49 @@ def _cam(centre, direction, name):
     return View(name=name, K=np.eye(3), cam_from_world=T, width=8, height=8)
 
 
-def test_degenerate_axes_raise():
+def test_parallel_or_diverging_axes_start_at_ten_baselines(caplog):
+    # a sideways row of cameras: the axes never meet, so the start is 10 x the median distance to the
+    # nearest cameras (here 0.5 and 1.0 from c0.0: 7.5), with a warning that says so
     parallel = Scene([_cam([x, 0, 0], [0, 0, 1], f"c{x}") for x in (0.0, 0.5, 1.0)])
     with pytest.raises(DelsError, match="parallel"):
-        initial_depth(parallel.views[0], parallel)
+        axes_closest_point(parallel.views)
+    with caplog.at_level("WARNING", logger="dels_blender"):
+        assert initial_depth(parallel.views[0], parallel) == pytest.approx(7.5)
+    assert "parallel" in caplog.text and "depth hint" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="dels_blender"):
+        assert initial_depth(parallel.views[1], parallel, warn=False) == pytest.approx(5.0)
+    assert caplog.text == ""
+    assert initial_depth(parallel.views[0], parallel, depth_hint=3.0) == 3.0
     # the axes meet at (0, 0, -1): behind camera a, 1.41 in front of camera b
     a = _cam([0, 0, 0], [0, 0, 1], "a")
     b = _cam([1, 0, 0], [-1, 0, -1], "b")
     scene = Scene([a, b])
     np.testing.assert_allclose(axes_closest_point(scene.views), [0, 0, -1], atol=1e-12)
-    with pytest.raises(DelsError, match="behind"):
-        initial_depth(a, scene)
+    with caplog.at_level("WARNING", logger="dels_blender"):
+        assert initial_depth(a, scene) == pytest.approx(10.0)
+    assert "behind" in caplog.text
     assert initial_depth(b, scene) == pytest.approx(np.sqrt(2))
+    # cameras turning about one centre see no parallax: no depth to start from
+    turning = Scene([_cam([0, 0, 0], d, f"t{i}") for i, d in enumerate(([0, 0, 1], [0.01, 0, 1], [0, 0.01, 1]))])
+    with pytest.raises(DelsError, match="share one centre"):
+        initial_depth(turning.views[0], turning)
+
+
+def test_the_pipeline_reconstructs_a_sideways_row_of_cameras_without_sparse_points():
+    """Validation scene 9 (parallel axes, no sparse points) was refused before session 38. It now starts at the
+    baseline guess and reconstructs (at 640x480 as well as from the true median depth: MODEL.md, Session 38)."""
+    from dels_blender.core.config import DelsConfig, FusionOptions
+    from dels_blender.core.pipeline import reconstruct
+    from dels_blender.core.weights_io import load_weights
+    from training.evaluate import validation_scenes
+    scene, gts = next(validation_scenes(1, 160, 120, first=9))
+    (r, gt), = gts.items()
+    with pytest.raises(DelsError, match="parallel"):
+        axes_closest_point(scene.views)
+    cfg = DelsConfig(num_sources=4, max_size=0, device="cpu", refs=[r], threads=2, refine_cameras="off",
+                     fusion=FusionOptions(beta=0.0, fuse_all=False))
+    res = reconstruct(scene, cfg, model=load_weights(None, "cpu"))
+    assert res.summary["initial_depth"][r] == pytest.approx(10 * baseline(scene.view(r), scene))
+    d = res.views[0].depth
+    assert np.mean((d > 0) & (np.abs(d - gt) <= 0.05 * gt)) > 0.3

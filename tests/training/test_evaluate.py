@@ -174,3 +174,11 @@ def test_summarize_averages_figures_and_leaves_names_out():
     got = ev.summarize(rows)
     assert got["ca<2%"] == pytest.approx(0.3) and got["by_beta"]["0"]["ca<2%"] == pytest.approx(0.2)
     assert got["camera_refinement"] == {"points": 15.0, "rotation_change_deg": [pytest.approx(0.2), pytest.approx(0.4)]}
+
+
+def test_validation_scenes_from_a_later_scene_continue_the_same_split():
+    # --val-first lets a larger split be scored in parts: scenes 1.. are the same renders either way
+    whole = [gts for _, gts in ev.validation_scenes(2, 96, 64)]
+    (later,) = [gts for _, gts in ev.validation_scenes(1, 96, 64, first=1)]
+    assert np.array_equal(next(iter(whole[1].values())), next(iter(later.values())))
+    assert not np.array_equal(next(iter(whole[0].values())), next(iter(later.values())))
