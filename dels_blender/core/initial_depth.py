@@ -32,6 +32,7 @@ MIN_AXES_CONDITION = 1e-3
 # the start depth for parallel axes, in multiples of the distance to the nearest cameras
 BASELINE_MULTIPLE = 10.0
 BASELINE_NEIGHBOURS = 4
+START_SOURCES = ("sparse points", "depth hint", "depth range", "camera axes", "baseline")
 
 
 def sparse_depth_range(view: View) -> Optional[tuple[float, float]]:
@@ -66,16 +67,22 @@ def axes_closest_point(views: list[View]) -> np.ndarray:
 def initial_depth(view: View, scene: Scene, depth_hint: Optional[float] = None, warn: bool = True) -> float:
     """Initial constant depth (in the model's units) for `view` as the reference; warn=False leaves the
     warning of the baseline guess (5. above) to the caller that starts a search from it."""
+    return start_depth(view, scene, depth_hint, warn)[0]
+
+
+def start_depth(view: View, scene: Scene, depth_hint: Optional[float] = None,
+                warn: bool = True) -> tuple[float, str]:
+    """initial_depth and where it came from: one of START_SOURCES, in the order of the module's list."""
     rng = sparse_depth_range(view)
     if rng is not None:
-        return 0.5 * (rng[0] + rng[1])
+        return 0.5 * (rng[0] + rng[1]), "sparse points"
     if depth_hint is not None:
         if not (np.isfinite(depth_hint) and depth_hint > 0):
             raise DelsError(f"the depth hint must be a positive number, got {depth_hint}")
-        return float(depth_hint)
+        return float(depth_hint), "depth hint"
     if view.depth_range is not None and view.depth_range[1] > 0:
         lo, hi = view.depth_range
-        return 0.5 * (max(float(lo), 0.0) + float(hi))
+        return 0.5 * (max(float(lo), 0.0) + float(hi)), "depth range"
     if len(scene.views) < 2:
         raise DelsError("cannot guess the scene depth from a single camera without sparse "
                         "points; give a depth hint")
@@ -83,7 +90,7 @@ def initial_depth(view: View, scene: Scene, depth_hint: Optional[float] = None, 
         X = axes_closest_point(scene.views)
         z = float((view.R @ X + view.t)[2])
         if np.isfinite(z) and z > 0:
-            return z
+            return z, "camera axes"
         why = "the point the cameras look at is behind it"
     except DelsError:
         why = "the cameras' optical axes are (nearly) parallel"
@@ -92,7 +99,7 @@ def initial_depth(view: View, scene: Scene, depth_hint: Optional[float] = None, 
         log.warning("'%s': %s and there are no sparse points, so the search starts at %.4g (%g times the distance "
                     "to the nearest cameras); give a depth hint if the scene is far nearer or farther",
                     view.name, why, z, BASELINE_MULTIPLE)
-    return z
+    return z, "baseline"
 
 
 def baseline(view: View, scene: Scene) -> float:

@@ -15,7 +15,7 @@ from .config import REFINE_MODES, DelsConfig
 from .errors import DelsError
 from .estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
 from .fusion import fuse_views, fuse_with_options, view_points
-from .initial_depth import initial_depth
+from .initial_depth import start_depth
 from .io.images import prepare_view
 from .models import DelsNet
 from .models.propagation import propagate
@@ -154,6 +154,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
 
     # which views each reference needs; select first so that all inputs are checked before work
     plan: list[tuple[str, list[str], float]] = []
+    start_sources: dict[str, str] = {}  # where each reference's start depth came from (initial_depth.START_SOURCES)
     for r in refs:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -162,7 +163,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
             log.warning(str(w.message))
         if not srcs:
             raise DelsError(f"reference '{r}' has no usable source view (need overlapping cameras)")
-        d0 = initial_depth(scene.view(r), scene, config.depth_hint)
+        d0, start_sources[r] = start_depth(scene.view(r), scene, config.depth_hint)
         plan.append((r, srcs, d0))
     needed = sorted({r for r, _, _ in plan} | {s for _, ss, _ in plan for s in ss}, key=names.index)
     prepared: dict[str, View] = {}
@@ -267,6 +268,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
         config=config.to_dict(), device=str(device), refs=[v.name for v in results],
         sources={v.name: v.sources for v in results},
         initial_depth={r: d0 for r, _, d0 in plan},
+        initial_depth_source=start_sources,
         seconds_per_view={v.name: round(v.seconds, 3) for v in results},
         seconds_total=round(time.time() - t_start, 3),
         peak_rss_gb=_peak_rss_gb(),

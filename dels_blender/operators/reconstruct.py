@@ -143,4 +143,10 @@ class DELS_OT_reconstruct(JobOperator, bpy.types.Operator):
         if refinement:
             from ..core.camera_refinement import RefinementReport
             self.report({"INFO"}, RefinementReport(**refinement).line())
+        guessed = [r for r, how in result.summary.get("initial_depth_source", {}).items() if how == "baseline"]
+        if guessed:
+            from ..core.initial_depth import BASELINE_MULTIPLE
+            self.report({"WARNING"}, f"{len(guessed)} reference(s) without sparse points, with camera axes that do not "
+                                     f"meet: the search started at {BASELINE_MULTIPLE:g}x the distance between the "
+                                     "cameras (import a COLMAP model with points for a start from the scene)")
         self.report({"INFO"}, f"Reconstructed {len(result.views)} views, {n} points into '{coll.name}'")

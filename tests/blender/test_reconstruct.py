@@ -3,6 +3,7 @@ fused cloud, images), naming on re-runs, cancel, bad input, depth previews."""
 import os
 
 import numpy as np
+import pytest
 import bpy
 
 from . import harness as h
@@ -156,6 +157,26 @@ def test_one_reference_is_its_own_fused_cloud(tmp_path):
     bpy.ops.dels.reconstruct()
     assert [o.name for o in bpy.data.collections["DELS Reconstruction.001"].objects] == \
         [f"DELS points {cam}.001"]
+
+
+def test_parallel_cameras_without_points_reconstruct_from_the_baseline_guess(tmp_path):
+    """Validation scene 9's cameras look the same way and its model has no points: the core used to refuse it with
+    "give a depth hint", which Blender has no field for. It now starts at 10x the camera spacing and says so."""
+    from dels_blender.core.initial_depth import BASELINE_MULTIPLE, baseline
+    from dels_blender.core.io.colmap import read_colmap
+    scene = h.fresh()
+    d = h.import_synth(tmp_path, seed=10_000_009, views=3, points=0)
+    model = read_colmap(d["sparse"], d["images"])
+    assert all(len(v.points3D) == 0 for v in model.views)
+    cam = _cams(scene)[0].name
+    h.select_only([cam])
+    h.fast_core(scene, sources=2).output = "POINTS"
+    scene.dels_settings.refine_cameras = "OFF"
+    assert bpy.ops.dels.reconstruct() == {"FINISHED"}
+    summ = h.summary(bpy.data.collections["DELS Reconstruction"])
+    assert summ["initial_depth_source"] == {cam: "baseline"}
+    v = model.view(cam + ".png")
+    assert summ["initial_depth"][cam] == pytest.approx(BASELINE_MULTIPLE * baseline(v, model), rel=1e-4)
 
 
 def test_second_run_adds_a_new_collection_and_saves(tmp_path):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dels_blender.core.errors import DelsError
-from dels_blender.core.initial_depth import axes_closest_point, baseline, initial_depth
+from dels_blender.core.initial_depth import axes_closest_point, baseline, initial_depth, start_depth
 from dels_blender.core.io.colmap import read_colmap
 from dels_blender.core.scene import Scene, View
 
@@ -35,8 +35,8 @@ def test_sun3d_mean_of_sparse_range(shared_data):
     for v in scene.views[::5]:
         d = v.point_depths()
         assert len(d) and np.all(d > 0)
-        z = initial_depth(v, scene, depth_hint=100.0)   # points win over the hint
-        assert z == pytest.approx(0.5 * (d.min() + d.max()))
+        z, source = start_depth(v, scene, depth_hint=100.0)   # points win over the hint
+        assert z == pytest.approx(0.5 * (d.min() + d.max())) and source == "sparse points"
         g = _gt(root, v)
         assert g.min() <= z <= g.max()
 
@@ -77,7 +77,7 @@ def test_hint_and_depth_range():
     v = View(name="a", K=np.eye(3), cam_from_world=np.eye(4), width=8, height=8,
              depth_range=(425.0, 935.0))
     scene = Scene([v])
-    assert initial_depth(v, scene) == 680.0
+    assert start_depth(v, scene) == (680.0, "depth range")
     assert initial_depth(v, scene, depth_hint=500.0) == 500.0
     with pytest.raises(DelsError, match="positive"):
         initial_depth(dataclasses.replace(v, depth_range=None), scene, depth_hint=-1.0)
@@ -104,13 +104,13 @@ def test_parallel_or_diverging_axes_start_at_ten_baselines(caplog):
     with pytest.raises(DelsError, match="parallel"):
         axes_closest_point(parallel.views)
     with caplog.at_level("WARNING", logger="dels_blender"):
-        assert initial_depth(parallel.views[0], parallel) == pytest.approx(7.5)
+        assert start_depth(parallel.views[0], parallel) == (pytest.approx(7.5), "baseline")
     assert "parallel" in caplog.text and "depth hint" in caplog.text
     caplog.clear()
     with caplog.at_level("WARNING", logger="dels_blender"):
         assert initial_depth(parallel.views[1], parallel, warn=False) == pytest.approx(5.0)
     assert caplog.text == ""
-    assert initial_depth(parallel.views[0], parallel, depth_hint=3.0) == 3.0
+    assert start_depth(parallel.views[0], parallel, depth_hint=3.0) == (3.0, "depth hint")
     # the axes meet at (0, 0, -1): behind camera a, 1.41 in front of camera b
     a = _cam([0, 0, 0], [0, 0, 1], "a")
     b = _cam([1, 0, 0], [-1, 0, -1], "b")
@@ -119,7 +119,7 @@ def test_parallel_or_diverging_axes_start_at_ten_baselines(caplog):
     with caplog.at_level("WARNING", logger="dels_blender"):
         assert initial_depth(a, scene) == pytest.approx(10.0)
     assert "behind" in caplog.text
-    assert initial_depth(b, scene) == pytest.approx(np.sqrt(2))
+    assert start_depth(b, scene) == (pytest.approx(np.sqrt(2)), "camera axes")
     # cameras turning about one centre see no parallax: no depth to start from
     turning = Scene([_cam([0, 0, 0], d, f"t{i}") for i, d in enumerate(([0, 0, 1], [0.01, 0, 1], [0, 0.01, 1]))])
     with pytest.raises(DelsError, match="share one centre"):
@@ -141,5 +141,6 @@ def test_the_pipeline_reconstructs_a_sideways_row_of_cameras_without_sparse_poin
                      fusion=FusionOptions(beta=0.0, fuse_all=False))
     res = reconstruct(scene, cfg, model=load_weights(None, "cpu"))
     assert res.summary["initial_depth"][r] == pytest.approx(10 * baseline(scene.view(r), scene))
+    assert res.summary["initial_depth_source"] == {r: "baseline"}
     d = res.views[0].depth
     assert np.mean((d > 0) & (np.abs(d - gt) <= 0.05 * gt)) > 0.3
