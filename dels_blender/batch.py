@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--no-subpartition] [--no-refiner] [--no-second-search] [--no-multiview] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--no-subpartition] [--no-refiner] [--no-second-search] [--no-multiview] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--no-cross-view] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
         [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
@@ -58,6 +58,9 @@ def _parser():
     p.add_argument("--no-smoothing", action="store_true",
                    help="leave each depth as the fill left it instead of giving it the plane fitted to its surface's "
                         "depths around it (which averages the matches' noise)")
+    p.add_argument("--no-cross-view", action="store_true",
+                   help="leave each reference's depth map as its own search and fusion made it instead of checking it "
+                        "against the other references' maps warped into it (the depth most of them agree on wins)")
     p.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
@@ -160,6 +163,8 @@ def run(argv) -> None:
         s.plane_fill = False
     if args.no_smoothing:
         s.plane_smoothing = False
+    if args.no_cross_view:
+        s.cross_view = False
     if args.refine_cameras is not None:
         s.refine_cameras = args.refine_cameras.upper()
     prefs = bpy.context.preferences.addons[addon].preferences

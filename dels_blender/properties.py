@@ -52,6 +52,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Smooth Surfaces", default=True,
         description="Give each depth the plane fitted to the depths around it on the same surface, which averages "
                     "the matches' noise and keeps edges; off: each depth as the fill left it")
+    cross_view: BoolProperty(
+        name="Cross-View Consensus", default=True,
+        description="Check each view's depth against the other reconstructed views' depths seen from it: the "
+                    "depth most of them agree on wins (needs several reference views); off: each view's own")
     coherent_fusion: BoolProperty(
         name="Coherent Fusion", default=True,
         description="Of each view's per-source depths prefer those that agree with their neighbourhood; "
@@ -113,7 +117,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
                                  second_search=self.second_search, multiview=self.multiview),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
                                  coherent=self.coherent_fusion, propagate=self.propagation,
-                                 plane_fill=self.plane_fill, smooth=self.plane_smoothing),
+                                 plane_fill=self.plane_fill, smooth=self.plane_smoothing,
+                                 cross_view=self.cross_view),
         )
 
 

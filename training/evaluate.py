@@ -207,10 +207,13 @@ def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=(), g
     t = time.time()
     res = reconstruct(scene, run_cfg, keep_candidates=True, model=model)
     secs = time.time() - t
-    G = gt_world_points(res.views, gts)
-    out = filtered_scores(res.views, gts, beta, G)
+    # the references with a ground truth (the split's scenes reconstruct every view for the cross-view consensus
+    # and score their first)
+    views = [vr for vr in res.views if vr.name in gts]
+    G = gt_world_points(views, gts)
+    out = filtered_scores(views, gts, beta, G)
     per_src = []
-    for vr in res.views:
+    for vr in views:
         gt_r = gt_at(gts[vr.name], vr.depth.shape)
         per_src += per_source_metrics(vr, gt_r)
         if previews:
@@ -219,15 +222,26 @@ def evaluate_scene(scene, gts: dict, cfg, previews=None, model=None, betas=(), g
             write_png(os.path.join(previews, f"{vr.stem}_depth.png"), preview_strip(shown, gt_r))
     out.update({f"src_{k}": v for k, v in summarize(per_src).items()})
     if betas:
-        out["by_beta"] = {f"{b:g}": filtered_scores(res.views, gts, b, G) for b in sorted(set(betas))}
+        out["by_beta"] = {f"{b:g}": filtered_scores(views, gts, b, G) for b in sorted(set(betas))}
     for label, sub in (gt_subsets or {}).items():
-        out[label] = filtered_scores(res.views, sub, beta, gt_world_points(res.views, sub))
+        out[label] = filtered_scores(views, sub, beta, gt_world_points(views, sub))
     out["s/map"] = secs / max(len(res.views), 1)
     out["peak_rss_gb"] = res.summary["peak_rss_gb"]
-    out["views"] = len(res.views)
+    out["views"] = len(views)
+    out["maps"] = len(res.views)
     if res.summary.get("camera_refinement"):
         out["camera_refinement"] = res.summary["camera_refinement"]
     return out
+
+
+def neighbour_references(scene, scored: list[str], num_sources: int) -> list[str]:
+    """The scene's other views that have a source of their own, to reconstruct beside the scored references for the
+    cross-view consensus (a view that no other overlaps would make the pipeline refuse the whole scene)."""
+    import warnings
+    from dels_blender.core.view_selection import select_sources
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return [n for n in scene.names() if n not in scored and select_sources(scene, n, num_sources)]
 
 
 def default_references(scene) -> list[str]:
@@ -298,18 +312,18 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 
 
 def evaluate_sample(weights=None, model=None, betas=(), search=None, coherent=True,
-                    refine_cameras=None, propagate=True, plane_fill=True, smooth=True) -> dict:
+                    refine_cameras=None, propagate=True, plane_fill=True, smooth=True, cross_view=True) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px);
     `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it,
     coherent=False the paper's per-view fusion rule, propagate=False the fusion without the propagation net,
-    plane_fill=False without the plane fill, smooth=False without the plane smoothing, refine_cameras the camera refinement mode (None: the
-    pipeline's default)."""
+    plane_fill=False without the plane fill, smooth=False without the plane smoothing, cross_view=False without the
+    cross-view consensus, refine_cameras the camera refinement mode (None: the pipeline's default)."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), search=search or SearchOptions(),
                      fusion=FusionOptions(fuse_all=False, coherent=coherent, propagate=propagate, plane_fill=plane_fill,
-                                          smooth=smooth),
+                                          smooth=smooth, cross_view=cross_view),
                      refine_cameras=DelsConfig().refine_cameras if refine_cameras is None else refine_cameras)
     return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
@@ -355,6 +369,9 @@ def main(argv=None):
                     help="each source searched on its pair alone (no multi-view candidates)")
     ap.add_argument("--multiview-top-scale", action="store_true",
                     help="the multi-view correlation at the ER-Net's top U-Net scale alone (session 29's), not at all three")
+    ap.add_argument("--no-cross-view", action="store_true",
+                    help="each reference's map as its own search and fusion made it (no cross-view consensus); the "
+                         "split's scenes then reconstruct their first view alone, as before session 39, 5x faster")
     ap.add_argument("--paper-fusion", action="store_true",
                     help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,
@@ -372,7 +389,7 @@ def main(argv=None):
     model = load_weights(args.weights, "cpu")
     fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion,
                            propagate=not args.no_propagation, plane_fill=not args.no_plane_fill,
-                           smooth=not args.no_smoothing)
+                           smooth=not args.no_smoothing, cross_view=not args.no_cross_view)
     report = {}
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
@@ -380,8 +397,12 @@ def main(argv=None):
         rows, shares, indices, refused = [], [], [], {}
         for index, (scene, gts, sky) in enumerate(validation_scenes(args.val, w, h, with_sky=True, first=args.val_first),
                                                   args.val_first):
+            # with the cross-view consensus every view is a reference, as a user reconstructs a scene; the first,
+            # whose ground truth is the split's, is scored
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
-                             refs=list(gts), search=search, fusion=fusion, refine_cameras=args.refine_cameras)
+                             refs=list(gts) + neighbour_references(scene, list(gts), args.num_sources)
+                             if fusion.cross_view else list(gts), search=search, fusion=fusion,
+                             refine_cameras=args.refine_cameras)
             flat = {n: flat_pixels(scene.view(n).image) & ~sky[n] for n in gts}
             subsets = {"without_sky": {n: np.where(sky[n], 0, d).astype(d.dtype) for n, d in gts.items()},
                        "textured": {n: np.where(sky[n] | flat[n], 0, d).astype(d.dtype) for n, d in gts.items()}}
@@ -422,11 +443,13 @@ def main(argv=None):
     if args.sample:
         report["sample"] = evaluate_sample(model=model, betas=betas, search=search, coherent=fusion.coherent,
                                            refine_cameras=args.refine_cameras, propagate=fusion.propagate,
-                                           plane_fill=fusion.plane_fill, smooth=fusion.smooth)
+                                           plane_fill=fusion.plane_fill, smooth=fusion.smooth,
+                                           cross_view=fusion.cross_view)
         # the shipped claim is written only for the shipped weights under the default search, fusion
         # and cameras
         if (not args.weights and search == SearchOptions() and fusion.coherent == FusionOptions().coherent
-                and fusion.propagate and fusion.plane_fill and fusion.smooth and args.refine_cameras == DelsConfig().refine_cameras):
+                and fusion.propagate and fusion.plane_fill and fusion.smooth and fusion.cross_view
+                and args.refine_cameras == DelsConfig().refine_cameras):
             keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
             with open(SAMPLE_METRICS, "w") as f:

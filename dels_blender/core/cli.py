@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-smoothing", action="store_true",
                    help="leave each depth as the fill left it instead of giving it the plane fitted to its surface's "
                         "depths around it (which averages the matches' noise)")
+    r.add_argument("--no-cross-view", action="store_true",
+                   help="leave each reference's depth map as its own search and fusion made it instead of checking it "
+                        "against the other references' maps warped into it (the depth most of them agree on wins)")
     r.add_argument("--paper-fusion", action="store_true",
                    help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
                         "preferring candidates that agree with their neighbourhood")
@@ -102,7 +105,8 @@ def run_reconstruct(args) -> int:
                                          second_search=not args.no_second_search, multiview=not args.no_multiview),
                      fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
                                           coherent=not args.paper_fusion, propagate=not args.no_propagation,
-                                          plane_fill=not args.no_plane_fill, smooth=not args.no_smoothing))
+                                          plane_fill=not args.no_plane_fill, smooth=not args.no_smoothing,
+                                          cross_view=not args.no_cross_view))
     progress, close = _progress_bar(args.quiet)
     try:
         result = reconstruct(scene, cfg, progress=progress)

@@ -79,6 +79,11 @@ class FusionOptions:
     # then each depth takes the plane fitted to its surface's depths around it (plane_smoothing.py, our addition:
     # averages the matches' sub-pixel noise, which short baselines turn into several per cent of depth)
     smooth: bool = True
+    # then, with several references, each one's map checked against its neighbours' maps warped into it: the depth
+    # most of them agree on wins, averaged over those that agree (cross_view.py, our addition: the neighbours'
+    # maps come from pairs the reference never matched; MODEL.md, Session 39)
+    cross_view: bool = True
+    cross_view_neighbours: int = 4  # other references warped into each one (the view selection's best)
     beta: float = 0.1             # confidence filter for points
     max_reproj_error: float = 1.0  # px, multi-view consistency
     max_depth_error: float = 0.01  # relative, multi-view consistency

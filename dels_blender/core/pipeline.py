@@ -12,6 +12,7 @@ import torch
 
 from .camera_refinement import AUTO_OFF_PX, refine_cameras
 from .config import REFINE_MODES, DelsConfig
+from .cross_view import CrossViewOptions, cross_view_consensus
 from .errors import DelsError
 from .estimate import LEVELS, ViewFeatures, estimate_depth, level_lines
 from .fusion import fuse_views, fuse_with_options, view_points
@@ -100,6 +101,33 @@ def finish_view(image: np.ndarray, fd: torch.Tensor, fc: torch.Tensor, cand_dept
     if fo.smooth:
         fd = smooth_planes(fd, fc)
     return fd, fc
+
+
+def finish_views(results: list[ViewResult], scene: Scene, config: DelsConfig,
+                 report: Callable[[float, str], None] = lambda f, m: None) -> None:
+    """The references' maps as the search and per-view fusion left them (before the β filter) -> in place: the
+    cross-view consensus among the references where `config.fusion.cross_view` has it and there are several, then
+    the β filter and each view's points."""
+    fo = config.fusion
+    if fo.cross_view and len(results) > 1:
+        report(1.0, "cross-view consensus")
+        t = time.time()
+        # each reference's neighbours: the other references the view selection ranks best for it
+        refs = Scene([scene.view(v.name) for v in results])
+        index = {v.name: i for i, v in enumerate(results)}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            neighbours = [[index[n] for n in select_sources(refs, v.name, fo.cross_view_neighbours)]
+                          for v in results]
+        agreed = cross_view_consensus([dict(depth=v.depth, confidence=v.confidence, K=v.K,
+                                            cam_from_world=v.cam_from_world) for v in results], neighbours,
+                                      CrossViewOptions())
+        for v, (d, c) in zip(results, agreed):
+            v.depth, v.confidence = d, c
+        log.info("cross-view consensus of %d views: %.1f s", len(results), time.time() - t)
+    for v in results:
+        v.depth = np.where(v.confidence >= fo.beta, v.depth, 0).astype(np.float32)
+        v.points = view_points(v.depth, v.confidence, v.image, v.K, v.cam_from_world)
 
 
 def reconstruct(scene: Scene, config: DelsConfig,
@@ -242,12 +270,9 @@ def reconstruct(scene: Scene, config: DelsConfig,
                 cands = tuple(torch.where(pick, per(b), per(a)).flatten(0, 1) for a, b in zip(cands, again))
                 fd, fc = fuse_view(net, ref, config.fusion, *cands)
             cand_d, cand_c, cand_dd, _ = cands
-            fd = torch.where(fc >= config.fusion.beta, fd, torch.zeros_like(fd))
-            depth = fd.float().cpu().numpy()
-            confm = fc.float().cpu().numpy()
-            pts = view_points(depth, confm, ref.image, ref.K, ref.cam_from_world)
-            vr = ViewResult(r, depth, confm, ref.K.copy(), ref.cam_from_world.copy(), ref.image,
-                            list(srcs), time.time() - t0, pts)
+            # before the β filter: the cross-view consensus reads every reference's whole map (finish_views)
+            vr = ViewResult(r, fd.float().cpu().numpy(), fc.float().cpu().numpy(), ref.K.copy(),
+                            ref.cam_from_world.copy(), ref.image, list(srcs), time.time() - t0)
             if keep_candidates:
                 # with the multi-view correlation each source has two: the pair's, then the multi-view one
                 vr.candidates = [dict(source=s, depth=d.float().cpu().numpy(), confidence=c.float().cpu().numpy(),
@@ -255,8 +280,9 @@ def reconstruct(scene: Scene, config: DelsConfig,
                                       cam_from_world=prepared[s].cam_from_world.copy())
                                  for s, d, c, dd in zip(srcs * (len(cand_d) // len(srcs)), cand_d, cand_c, cand_dd)]
             results.append(vr)
-            log.info("%s: %.1f s, %d points", r, time.time() - t0, len(pts))
+            log.info("%s: %.1f s", r, time.time() - t0)
     feats.clear()
+    finish_views(results, scene, config, report)
     fused = None
     if config.fusion.fuse_all and len(results) > 1:
         report(1.0, "fusing views")

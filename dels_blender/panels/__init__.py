@@ -55,6 +55,7 @@ class VIEW3D_PT_dels_reconstruct(_DelsPanel, bpy.types.Panel):
         col.prop(s, "propagation")
         col.prop(s, "plane_fill")
         col.prop(s, "plane_smoothing")
+        col.prop(s, "cross_view")
         col.prop(s, "refine_cameras")
         if s.refine_cameras != "OFF" and not deps.have("pycolmap"):
             col.label(text="Refine Cameras needs pycolmap (Preferences > Install dependencies)", icon="ERROR")
