@@ -98,6 +98,12 @@ def test_val_cli_reports_each_scene(tmp_path):
         assert 0 <= r["flat_share"] < 1 and r["sky_share"] + r["flat_share"] <= 1
         assert (r["ca<2% textured"] == r["ca<2% without sky"]) == (r["flat_share"] == 0)
     assert "ca<2%" in rep["textured"] and rep["flat_share"] == pytest.approx((a["flat_share"] + b["flat_share"]) / 2, abs=1e-4)
+    # the cross-view consensus (the default) reconstructs each scene's 5 views and scores the first alone
+    assert rep["maps"] == 5 and rep["views"] == 1
+    ev.main(["--val", "1", "--val-size", "160x128", "--num-sources", "1", "--device", "cpu", "--no-cross-view",
+             "--json", str(out)])
+    alone = json.loads(out.read_text())["validation"]
+    assert alone["maps"] == 1 and alone["views"] == 1
 
 
 def test_flat_pixels_are_those_without_signal():
@@ -124,8 +130,8 @@ def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):
 
 
 def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
-    """--sample --iterations, --no-second-search and --no-multiview reach the search, --paper-fusion, --no-plane-fill and --no-smoothing
-    the fusion and
+    """--sample --iterations, --no-second-search and --no-multiview reach the search, --paper-fusion, --no-plane-fill,
+    --no-smoothing and --no-cross-view the fusion and
     --refine-cameras the cameras, and only the default search, fusion and cameras may rewrite the shipped claim
     (sample_metrics.json); the scoring itself is replaced here, the plumbing is real."""
     from dels_blender.core.config import ITERATION_PRESETS
@@ -133,9 +139,10 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     seen = []
 
     def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None, propagate=True,
-                    plane_fill=True, smooth=True):
+                    plane_fill=True, smooth=True, cross_view=True):
         seen.append((search.iterations, coherent, refine_cameras, plane_fill) + (() if search.second_search else ("one",))
-                    + (() if smooth else ("rough",)) + (() if search.multiview else ("pairs",)))
+                    + (() if smooth else ("rough",)) + (() if search.multiview else ("pairs",))
+                    + (() if cross_view else ("alone",)))
         assert propagate
         return {"ca<2%": 0.5}
 
@@ -155,6 +162,8 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "one") and claim.read_text() == "{}"
     ev.main(["--sample", "--no-multiview"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "pairs") and claim.read_text() == "{}"
+    ev.main(["--sample", "--no-cross-view"])
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "alone") and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "on", True) and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras", "off"])
