@@ -3,8 +3,9 @@ references that see the same surfaces.
 
 A reference's map comes from its own pairs only. Another reference's map comes from other pairs, among them the
 source-to-source baselines that the first reference never matched, and its propagation and fills saw another photo.
-So where one map is wrong, a neighbour's is often right: on the validation split's first scenes, with every view a
-reference, some neighbour's map is within 2 % on a further 11-16 % of a reference's pixels (MODEL.md, Session 39).
+So where one map is wrong, a neighbour's is often right: on the validation split's scenes 0 and 1, with every view a
+reference, some neighbour's map is within 2 % where the reference's own is not on 11-12 % of its pixels (MODEL.md,
+Session 39).
 Each neighbour's map is forward-warped into the reference (the nearest surface wins a pixel). Per pixel the
 hypotheses are the reference's own depth and the warped ones, each where its confidence reaches `min_conf`; a warped
 one takes part only where at least `min_support` maps (itself included) agree with it (within `agree_tol`). The
