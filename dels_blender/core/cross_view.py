@@ -9,8 +9,9 @@ Session 39).
 Each neighbour's map is forward-warped into the reference (the nearest surface wins a pixel). Per pixel the
 hypotheses are the reference's own depth and the warped ones, each where its confidence reaches `min_conf`; a warped
 one takes part only where at least `min_support` maps (itself included) agree with it (within `agree_tol`). The
-hypothesis with the most maps agreeing with it, plus its own confidence, wins; the reference's own depth wins ties. The depth becomes the confidence-weighted mean, in log depth, of the hypotheses within
-`mean_tol` of the winner, and its confidence the largest of theirs. Maps are read as they were before the
+hypothesis with the most maps agreeing with it, plus its own confidence, wins; the reference's own depth wins ties.
+The depth becomes the confidence-weighted mean, in log depth, of the hypotheses within `mean_tol` of the winner, and
+its confidence the largest of theirs. Maps are read as they were before the
 consensus, so the order of the references does not matter. numpy, on the maps' resolution.
 """
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 
 from .geometry import backproject
+
 
 @dataclass
 class CrossViewOptions:
