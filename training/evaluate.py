@@ -111,17 +111,20 @@ def per_source_metrics(vr, gt) -> list[dict]:
 
 def summarize(rows: list[dict]) -> dict:
     """Mean of each figure over rows (NaN ignored); nested dicts (the β sweep) are averaged key by key;
-    numbers in lists (the camera refinement's median / max pairs) element by element; names are left out."""
-    keys = rows[0].keys() if rows else []
+    numbers in lists (the camera refinement's median / max pairs) element by element; names are left out.
+    A figure some rows lack is averaged over the rows that have it (a scene whose camera check failed has no
+    camera refinement report)."""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
     out = {}
     for k in keys:
-        v = rows[0][k]
+        have = [r[k] for r in rows if k in r]
+        v = have[0]
         if isinstance(v, dict):
-            out[k] = summarize([r[k] for r in rows])
+            out[k] = summarize(have)
         elif isinstance(v, (int, float, np.number)) and not isinstance(v, bool):
-            out[k] = float(np.nanmean([r[k] for r in rows]))
+            out[k] = float(np.nanmean(have))
         elif isinstance(v, (list, tuple)) and v and all(isinstance(x, (int, float)) for x in v):
-            out[k] = [float(x) for x in np.nanmean([r[k] for r in rows], axis=0)]
+            out[k] = [float(x) for x in np.nanmean(have, axis=0)]
     return out
 
 

@@ -185,6 +185,16 @@ def test_summarize_averages_figures_and_leaves_names_out():
     assert got["camera_refinement"] == {"points": 15.0, "rotation_change_deg": [pytest.approx(0.2), pytest.approx(0.4)]}
 
 
+def test_summarize_averages_a_figure_over_the_scenes_that_have_it():
+    """A scene whose camera check failed (the cameras kept, with a warning) has no refinement report; the split's
+    summary still averages the others' (split scenes 8-15 ended in a KeyError at the summary once)."""
+    rows = [{"ca<2%": 0.2, "camera_refinement": {"points": 10}}, {"ca<2%": 0.4},
+            {"ca<2%": 0.6, "camera_refinement": {"points": 30}}]
+    got = ev.summarize(rows)
+    assert got["ca<2%"] == pytest.approx(0.4) and got["camera_refinement"] == {"points": 20.0}
+    assert ev.summarize([]) == {}
+
+
 def test_validation_scenes_from_a_later_scene_continue_the_same_split():
     # --val-first lets a larger split be scored in parts: scenes 1.. are the same renders either way
     whole = [gts for _, gts in ev.validation_scenes(2, 96, 64)]
