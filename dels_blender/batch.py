@@ -21,9 +21,25 @@ dels.solve_photos, dels.reconstruct), as any batch script can.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 import time
+
+
+def _package_parent() -> str:
+    """The folder that holds this add-on's package (the checkout, or the installed extension's repository)."""
+    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _core_switches():
+    """The core's table of pipeline switches (dels_blender.core.switches; no bpy): imported from this package, or,
+    where this file runs as a script, from the package folder beside it."""
+    if __package__:
+        return importlib.import_module(__package__ + ".core.switches")
+    if _package_parent() not in sys.path:
+        sys.path.insert(0, _package_parent())
+    return importlib.import_module("dels_blender.core.switches")
 
 
 def _parser():
@@ -40,30 +56,7 @@ def _parser():
     p.add_argument("--max-size", type=int, default=None)
     p.add_argument("--sources", type=int, default=None)
     p.add_argument("--iterations", default=None, help="iteration preset (paper, fast, thorough)")
-    p.add_argument("--no-subpartition", action="store_true",
-                   help="report the last partition's centre (the paper's estimate) instead of refining inside it")
-    p.add_argument("--no-refiner", action="store_true",
-                   help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
-    p.add_argument("--no-second-search", action="store_true",
-                   help="search each source once, from the constant initial depth, instead of searching it again "
-                        "from the first depth map and keeping each pixel's more confident estimate (about half the time)")
-    p.add_argument("--no-multiview", action="store_true",
-                   help="search each source once in the first round, on its pair alone (the paper's), instead of also with "
-                        "the correlation averaged over all the reference's sources (two candidates per source)")
-    p.add_argument("--no-propagation", action="store_true",
-                   help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
-    p.add_argument("--no-plane-fill", action="store_true",
-                   help="leave textureless regions as the search and propagation left them instead of giving the "
-                        "depths the β filter would drop there the plane their confident surroundings agree on")
-    p.add_argument("--no-smoothing", action="store_true",
-                   help="leave each depth as the fill left it instead of giving it the plane fitted to its surface's "
-                        "depths around it (which averages the matches' noise)")
-    p.add_argument("--no-cross-view", action="store_true",
-                   help="leave each reference's depth map as its own search and fusion made it instead of checking it "
-                        "against the other references' maps warped into it (the depth most of them agree on wins)")
-    p.add_argument("--paper-fusion", action="store_true",
-                   help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
-                        "preferring candidates that agree with their neighbourhood")
+    _core_switches().add_switches(p)
     p.add_argument("--refine-cameras", nargs="?", const="on", default=None, choices=("off", "auto", "on"),
                    help="re-estimate the poses against the photos before reconstructing (pycolmap), for "
                         "cameras from a tracker, a phone or another program: 'on' (the flag alone), 'auto' "
@@ -84,9 +77,8 @@ def _addon_module():
     for name in bpy.context.preferences.addons.keys():
         if name == "dels_blender" or name.endswith(".dels_blender"):
             return name
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    if here not in sys.path:
-        sys.path.insert(0, here)
+    if _package_parent() not in sys.path:
+        sys.path.insert(0, _package_parent())
     bpy.context.preferences.use_preferences_save = False
     if addon_utils.enable("dels_blender", default_set=True) is None:
         raise RuntimeError("could not enable the dels_blender add-on")
@@ -147,24 +139,10 @@ def run(argv) -> None:
         s.iterations = args.iterations
     if args.beta is not None:
         s.beta = args.beta
-    if args.no_subpartition:
-        s.subpartition = False
-    if args.no_refiner:
-        s.refiner = False
-    if args.no_second_search:
-        s.second_search = False
-    if args.no_multiview:
-        s.multiview = False
-    if args.no_propagation:
-        s.propagation = False
-    if args.paper_fusion:
-        s.coherent_fusion = False
-    if args.no_plane_fill:
-        s.plane_fill = False
-    if args.no_smoothing:
-        s.plane_smoothing = False
-    if args.no_cross_view:
-        s.cross_view = False
+    setting_of = importlib.import_module(addon + ".properties").SWITCH_SETTINGS
+    for sw in _core_switches().SWITCHES:
+        if getattr(args, sw.dest):
+            setattr(s, setting_of[sw.field], False)
     if args.refine_cameras is not None:
         s.refine_cameras = args.refine_cameras.upper()
     prefs = bpy.context.preferences.addons[addon].preferences

@@ -4,12 +4,20 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
 from .core.config import ITERATION_PRESETS, DelsConfig, FusionOptions, SearchOptions
+from .core.switches import SWITCHES
 
 _PRESET_TEXT = {"paper": "Paper (2, 2, 4)", "fast": "Fast", "thorough": "Thorough"}
 
 
 _PRESET_ITEMS = [(k, _PRESET_TEXT.get(k, k.title()), f"Search iterations I0, I1, I2 = {v}")
                  for k, v in ITERATION_PRESETS.items()]
+
+
+# the settings property of each core switch (core/switches.py: the option field a command line's --no-... turns off),
+# so that the panel's settings and the batch script's flags reach the same options
+SWITCH_SETTINGS = {"subpartition": "subpartition", "refiner": "refiner", "second_search": "second_search",
+                   "multiview": "multiview", "propagate": "propagation", "plane_fill": "plane_fill",
+                   "smooth": "plane_smoothing", "cross_view": "cross_view", "coherent": "coherent_fusion"}
 
 
 class DELS_PG_settings(bpy.types.PropertyGroup):
@@ -112,14 +120,13 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             refs=list(refs) if refs is not None else None,
             threads=prefs.threads if prefs is not None else 0,
             refine_cameras=self.refine_cameras.lower(),
-            search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]),
-                                 subpartition=self.subpartition, refiner=self.refiner,
-                                 second_search=self.second_search, multiview=self.multiview),
-            fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all,
-                                 coherent=self.coherent_fusion, propagate=self.propagation,
-                                 plane_fill=self.plane_fill, smooth=self.plane_smoothing,
-                                 cross_view=self.cross_view),
+            search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]), **self._switches("search")),
+            fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all, **self._switches("fusion")),
         )
+
+    def _switches(self, options: str) -> dict:
+        """The switchable steps of `options` ("search" or "fusion") as these settings have them."""
+        return {sw.field: bool(getattr(self, SWITCH_SETTINGS[sw.field])) for sw in SWITCHES if sw.options == options}
 
 
 classes = (DELS_PG_settings,)

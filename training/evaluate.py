@@ -335,6 +335,7 @@ def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from dels_blender.core.config import (ITERATION_PRESETS, REFINE_MODES, DelsConfig, FusionOptions, SearchOptions,
                                           parse_iterations)
+    from dels_blender.core.switches import add_switches, switched_off
     from dels_blender.core.weights_io import load_weights
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--val", type=int, default=0, help="number of synthetic validation scenes")
@@ -356,27 +357,10 @@ def main(argv=None):
                          + ", ".join(ITERATION_PRESETS))
     ap.add_argument("--depth-hint", type=float)
     ap.add_argument("--previews", help="folder for image | depth | ground truth | confidence strips")
-    ap.add_argument("--no-subpartition", action="store_true",
-                    help="the last partition's centre as the estimate (the paper's), no refinement inside it")
-    ap.add_argument("--no-refiner", action="store_true",
-                    help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
-    ap.add_argument("--no-propagation", action="store_true",
-                    help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
-    ap.add_argument("--no-plane-fill", action="store_true",
-                    help="leave textureless regions as the search and propagation left them (no plane fill)")
-    ap.add_argument("--no-smoothing", action="store_true",
-                    help="leave each depth as it is (no local plane smoothing after the fill)")
-    ap.add_argument("--no-second-search", action="store_true",
-                    help="one search per source from the constant initial depth (no second search from the first depth map)")
-    ap.add_argument("--no-multiview", action="store_true",
-                    help="each source searched on its pair alone (no multi-view candidates)")
+    add_switches(ap, notes={"--no-cross-view": "the split's scenes then reconstruct their first view alone, as "
+                                               "before session 39, 5x faster"})
     ap.add_argument("--multiview-top-scale", action="store_true",
                     help="the multi-view correlation at the ER-Net's top U-Net scale alone (session 29's), not at all three")
-    ap.add_argument("--no-cross-view", action="store_true",
-                    help="each reference's map as its own search and fusion made it (no cross-view consensus); the "
-                         "split's scenes then reconstruct their first view alone, as before session 39, 5x faster")
-    ap.add_argument("--paper-fusion", action="store_true",
-                    help="per-view fusion by the finest ΔD alone (the paper's rule), not the coherent choice")
     ap.add_argument("--refine-cameras", nargs="?", const="on", default=DelsConfig().refine_cameras,
                     choices=REFINE_MODES,
                     help="the pipeline's camera refinement, for every set: on (the flag alone), auto (the default, "
@@ -386,13 +370,10 @@ def main(argv=None):
                     help="evaluate the bundled sample scene and store the figures the shipped-model test checks")
     args = ap.parse_args(argv)
     betas = tuple(float(x) for x in args.betas.split(",") if x.strip())
-    search = SearchOptions(iterations=args.iterations, subpartition=not args.no_subpartition,
-                           refiner=not args.no_refiner, second_search=not args.no_second_search,
-                           multiview=not args.no_multiview, multiview_all_scales=not args.multiview_top_scale)
+    search = SearchOptions(iterations=args.iterations, multiview_all_scales=not args.multiview_top_scale,
+                           **switched_off(args, "search"))
     model = load_weights(args.weights, "cpu")
-    fusion = FusionOptions(beta=args.beta, fuse_all=False, coherent=not args.paper_fusion,
-                           propagate=not args.no_propagation, plane_fill=not args.no_plane_fill,
-                           smooth=not args.no_smoothing, cross_view=not args.no_cross_view)
+    fusion = FusionOptions(beta=args.beta, fuse_all=False, **switched_off(args, "fusion"))
     report = {}
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))

@@ -13,6 +13,7 @@ import sys
 
 from .config import DelsConfig, FusionOptions, ITERATION_PRESETS, REFINE_MODES, SearchOptions
 from .errors import Cancelled, DelsError
+from .switches import add_switches, switched_off
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,30 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--weights", help="weights file (default: the bundled one)")
     r.add_argument("--depth-hint", type=float, help="initial depth when the model has no sparse points")
     r.add_argument("--iterations", default="paper", choices=sorted(ITERATION_PRESETS))
-    r.add_argument("--no-subpartition", action="store_true",
-                   help="report the last partition's centre (the paper's estimate) instead of refining inside it")
-    r.add_argument("--no-refiner", action="store_true",
-                   help="leave out the weights' learned sub-pixel refiner (where the file has one): the search's own estimate")
-    r.add_argument("--no-second-search", action="store_true",
-                   help="search each source once, from the constant initial depth, instead of searching it again "
-                        "from the first depth map and keeping each pixel's more confident estimate (about half the time)")
-    r.add_argument("--no-multiview", action="store_true",
-                   help="search each source once in the first round, on its pair alone (the paper's), instead of also with "
-                        "the correlation averaged over all the reference's sources (two candidates per source)")
-    r.add_argument("--no-propagation", action="store_true",
-                   help="leave out the weights' learned propagation net (where the file has one): the fused depth as the search and fusion left it")
-    r.add_argument("--no-plane-fill", action="store_true",
-                   help="leave textureless regions as the search and propagation left them instead of giving the "
-                        "depths the β filter would drop there the plane their confident surroundings agree on")
-    r.add_argument("--no-smoothing", action="store_true",
-                   help="leave each depth as the fill left it instead of giving it the plane fitted to its surface's "
-                        "depths around it (which averages the matches' noise)")
-    r.add_argument("--no-cross-view", action="store_true",
-                   help="leave each reference's depth map as its own search and fusion made it instead of checking it "
-                        "against the other references' maps warped into it (the depth most of them agree on wins)")
-    r.add_argument("--paper-fusion", action="store_true",
-                   help="fuse each view's candidates by the finest ΔD alone (the paper's rule) instead of "
-                        "preferring candidates that agree with their neighbourhood")
+    add_switches(r)
     r.add_argument("--refine-cameras", nargs="?", const="on", default="auto", choices=REFINE_MODES,
                    help="re-estimate the poses against the photos first (pycolmap: SIFT, matching, bundle "
                         "adjustment; for poses from a tracker, a phone or another program) and write "
@@ -101,12 +79,8 @@ def run_reconstruct(args) -> int:
                      refs=[s.strip() for s in args.refs.split(",") if s.strip()] if args.refs else None,
                      threads=args.threads, refine_cameras=args.refine_cameras,
                      search=SearchOptions(iterations=ITERATION_PRESETS[args.iterations],
-                                         subpartition=not args.no_subpartition, refiner=not args.no_refiner,
-                                         second_search=not args.no_second_search, multiview=not args.no_multiview),
-                     fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse,
-                                          coherent=not args.paper_fusion, propagate=not args.no_propagation,
-                                          plane_fill=not args.no_plane_fill, smooth=not args.no_smoothing,
-                                          cross_view=not args.no_cross_view))
+                                         **switched_off(args, "search")),
+                     fusion=FusionOptions(beta=args.beta, fuse_all=not args.no_fuse, **switched_off(args, "fusion")))
     progress, close = _progress_bar(args.quiet)
     try:
         result = reconstruct(scene, cfg, progress=progress)

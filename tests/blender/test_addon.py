@@ -164,3 +164,21 @@ def test_install_dependencies_worker_reports_pip_failure_in_one_line(tmp_path):
     finally:
         deps.pip_command = orig
         preferences._install.update(running=False, error=None, lines=[])
+
+
+def test_every_core_switch_has_a_panel_setting_that_reaches_its_option():
+    """core/switches.py's steps, each with the settings property the batch script sets and to_config reads."""
+    from dels_blender.core.switches import SWITCHES
+    from dels_blender.properties import SWITCH_SETTINGS
+    h.fresh()
+    s = bpy.context.scene.dels_settings
+    assert set(SWITCH_SETTINGS) == {sw.field for sw in SWITCHES}
+    for sw in SWITCHES:
+        prop = SWITCH_SETTINGS[sw.field]
+        assert getattr(s, prop) is True, prop
+        setattr(s, prop, False)
+        cfg = s.to_config()
+        assert getattr(getattr(cfg, sw.options), sw.field) is False, sw
+        others = [o for o in SWITCHES if o is not sw]
+        assert all(getattr(getattr(cfg, o.options), o.field) is True for o in others), sw
+        setattr(s, prop, True)
