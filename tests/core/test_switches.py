@@ -43,7 +43,7 @@ def test_no_flag_leaves_the_defaults_and_notes_extend_the_help():
     assert "a caller's own sentence" in ap.format_help()
 
 
-def test_the_cli_and_the_evaluation_take_every_switch():
+def test_the_cli_takes_every_switch():
     from dels_blender.core.cli import build_parser
     args = build_parser().parse_args(["reconstruct", "--colmap", "m", "--out", "o", *(sw.flag for sw in SWITCHES)])
     assert all(getattr(args, sw.dest) for sw in SWITCHES)
