@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--no-subpartition] [--no-refiner] [--no-second-search] [--no-multiview] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--no-cross-view] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--preset full|fast] [--no-subpartition] [--no-refiner] [--no-second-search] [--no-multiview] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--no-cross-view] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
         [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):
@@ -56,7 +56,7 @@ def _parser():
     p.add_argument("--max-size", type=int, default=None)
     p.add_argument("--sources", type=int, default=None)
     p.add_argument("--iterations", default=None, help="iteration preset (paper, fast, thorough)")
-    _core_switches().add_switches(p)
+    _core_switches().add_switches(p, preset_default=None)
     p.add_argument("--refine-cameras", nargs="?", const="on", default=None, choices=("off", "auto", "on"),
                    help="re-estimate the poses against the photos before reconstructing (pycolmap), for "
                         "cameras from a tracker, a phone or another program: 'on' (the flag alone), 'auto' "
@@ -139,10 +139,13 @@ def run(argv) -> None:
         s.iterations = args.iterations
     if args.beta is not None:
         s.beta = args.beta
+    if args.preset is not None:
+        # a preset sets every switched step (on unless it turns it off); the --no-... flags then turn off more.
+        # Without one the opened file's settings stay, as for every other option not given
+        s.apply_preset(args.preset)
     setting_of = importlib.import_module(addon + ".properties").SWITCH_SETTINGS
-    for sw in _core_switches().SWITCHES:
-        if getattr(args, sw.dest):
-            setattr(s, setting_of[sw.field], False)
+    for field in _core_switches().fields_off(args):
+        setattr(s, setting_of[field], False)
     if args.refine_cameras is not None:
         s.refine_cameras = args.refine_cameras.upper()
     prefs = bpy.context.preferences.addons[addon].preferences

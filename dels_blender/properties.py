@@ -4,7 +4,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
 from .core.config import ITERATION_PRESETS, DelsConfig, FusionOptions, SearchOptions
-from .core.switches import SWITCHES
+from .core.switches import PRESETS, SWITCHES, preset
 
 _PRESET_TEXT = {"paper": "Paper (2, 2, 4)", "fast": "Fast", "thorough": "Thorough"}
 
@@ -123,6 +123,20 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
             search=SearchOptions(iterations=tuple(ITERATION_PRESETS[self.iterations]), **self._switches("search")),
             fusion=FusionOptions(beta=round(float(self.beta), 6), fuse_all=self.fuse_all, **self._switches("fusion")),
         )
+
+    def apply_preset(self, name: str) -> None:
+        """Every switched step on, except those the core preset `name` (core/switches.py PRESETS) turns off."""
+        off = preset(name).off
+        for sw in SWITCHES:
+            setattr(self, SWITCH_SETTINGS[sw.field], sw.field not in off)
+
+    def preset_name(self) -> str:
+        """The core preset whose steps these settings have, "" where they match none (a step switched by hand)."""
+        on = {sw.field for sw in SWITCHES if getattr(self, SWITCH_SETTINGS[sw.field])}
+        for p in PRESETS:
+            if on == {sw.field for sw in SWITCHES} - set(p.off):
+                return p.name
+        return ""
 
     def _switches(self, options: str) -> dict:
         """The switchable steps of `options` ("search" or "fusion") as these settings have them."""

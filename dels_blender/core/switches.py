@@ -1,7 +1,9 @@
-"""The pipeline's steps that are on by default and a command line may switch off.
+"""The pipeline's steps that are on by default and a command line may switch off, and the presets: named
+sets of them for a measured trade of time against accuracy.
 
 One table for the core CLI, the Blender batch script and the evaluation, so that a step's flag, its
 help and the option it turns off are written once (each new step used to be added in three places).
+The Blender panel's preset buttons read PRESETS too.
 """
 from __future__ import annotations
 
@@ -50,14 +52,54 @@ SWITCHES = (
 )
 
 
-def add_switches(parser: argparse.ArgumentParser, notes: dict | None = None) -> None:
-    """Add every switch to `parser`; `notes` appends a caller's own sentence to a flag's help."""
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    off: tuple[str, ...]   # the switches' fields it turns off; every other switched step stays on
+    help: str
+
+
+# the two steps that make most of a map's time (MODEL.md, Sessions 41-42; 2 CPU threads, 640x480): split scenes 0-3
+# within 2 % 55.7 in 59.2 s per map with every step, 52.6 in 18.8 s without them; sun3d_room 28.4 in 60.6 s, 28.0
+# in 19.3 s. Without the multi-view matching alone: 54.1 in 30.8 s and 27.8 in 32.9 s, so no preset of its own
+PRESETS = (
+    Preset("full", (), "every step (the pipeline's default)"),
+    Preset("fast", ("second_search", "multiview"),
+           "without the second search and the multi-view matching: about 3 times as fast, a few points less "
+           "accurate"),
+)
+DEFAULT_PRESET = "full"
+
+
+def preset(name: str) -> Preset:
+    for p in PRESETS:
+        if p.name == name:
+            return p
+    raise ValueError(f"unknown preset '{name}' ({', '.join(p.name for p in PRESETS)})")
+
+
+def add_switches(parser: argparse.ArgumentParser, notes: dict | None = None,
+                 preset_default: str | None = DEFAULT_PRESET) -> None:
+    """Add every switch and the --preset choice to `parser`; `notes` appends a caller's own sentence to a flag's
+    help. preset_default None: no preset unless one is given (the batch script, which leaves an opened file's
+    settings as they are unless told)."""
     notes = notes or {}
+    parser.add_argument("--preset", choices=[p.name for p in PRESETS], default=preset_default,
+                        help="; ".join(f"{p.name}: {p.help}" for p in PRESETS) + ". The --no-... flags turn off "
+                             "further steps" + ("" if preset_default else "; without --preset every step stays as "
+                                                "the settings have it"))
     for sw in SWITCHES:
         parser.add_argument(sw.flag, action="store_true", help=sw.help + (f"; {notes[sw.flag]}" if sw.flag in notes else ""))
 
 
+def fields_off(args: argparse.Namespace) -> set[str]:
+    """The switches' fields that `args` turns off: its preset's and its flags'."""
+    return set(preset(getattr(args, "preset", None) or DEFAULT_PRESET).off) | {sw.field for sw in SWITCHES
+                                                                        if getattr(args, sw.dest)}
+
+
 def switched_off(args: argparse.Namespace, options: str) -> dict:
-    """{field: False} for each switch of `options` ("search" or "fusion") given in `args`, to pass to
-    SearchOptions / FusionOptions (whose fields default to on)."""
-    return {sw.field: False for sw in SWITCHES if sw.options == options and getattr(args, sw.dest)}
+    """{field: False} for each switch of `options` ("search" or "fusion") that `args` turns off (fields_off), to
+    pass to SearchOptions / FusionOptions (whose fields default to on)."""
+    off = fields_off(args)
+    return {sw.field: False for sw in SWITCHES if sw.options == options and sw.field in off}

@@ -1,9 +1,9 @@
-"""bpy operators: import cameras, solve from photos, reconstruct, depth previews."""
+"""bpy operators: import cameras, solve from photos, reconstruct, depth previews, presets."""
 import bpy
 
-from . import _job, cameras, preview, reconstruct
+from . import _job, cameras, presets, preview, reconstruct
 
-classes = (*cameras.classes, reconstruct.DELS_OT_reconstruct, *preview.classes)
+classes = (*cameras.classes, reconstruct.DELS_OT_reconstruct, *preview.classes, *presets.classes)
 
 
 def register():

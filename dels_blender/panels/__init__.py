@@ -2,6 +2,7 @@
 import bpy
 
 from .. import deps
+from ..core.switches import PRESETS
 from ..bridge import views as bviews
 from ..operators._job import STATE
 from ..operators.preview import active_camera
@@ -47,6 +48,12 @@ class VIEW3D_PT_dels_reconstruct(_DelsPanel, bpy.types.Panel):
         col.prop(s, "num_sources")
         col.prop(s, "max_size")
         col.prop(s, "iterations")
+        # the core presets: the one the switches below match is shown pressed
+        row = col.row(align=True)
+        row.label(text="Preset")
+        current = s.preset_name()
+        for p in PRESETS:
+            row.operator("dels.apply_preset", text=p.name.title(), depress=p.name == current).preset = p.name
         col.prop(s, "subpartition")
         col.prop(s, "refiner")
         col.prop(s, "second_search")

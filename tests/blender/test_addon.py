@@ -8,7 +8,7 @@ import bpy
 from . import harness as h
 
 OUR_TYPES = ("DELS_OT_reconstruct", "DELS_OT_import_colmap", "DELS_OT_solve_photos",
-             "DELS_OT_show_depth", "VIEW3D_PT_dels_reconstruct",
+             "DELS_OT_show_depth", "DELS_OT_apply_preset", "VIEW3D_PT_dels_reconstruct",
              "VIEW3D_PT_dels_cameras", "VIEW3D_PT_dels_preview", "DELS_OT_install_dependencies")
 
 
@@ -182,3 +182,28 @@ def test_every_core_switch_has_a_panel_setting_that_reaches_its_option():
         others = [o for o in SWITCHES if o is not sw]
         assert all(getattr(getattr(cfg, o.options), o.field) is True for o in others), sw
         setattr(s, prop, True)
+
+
+def test_a_preset_button_sets_the_switched_steps_and_the_panel_knows_which_is_set():
+    """dels.apply_preset: core/switches.py's presets as one click; the settings tell which preset they match."""
+    from dels_blender.core.switches import PRESETS
+    from dels_blender.properties import SWITCH_SETTINGS
+    h.fresh()
+    s = bpy.context.scene.dels_settings
+    assert s.preset_name() == "full"
+    assert bpy.ops.dels.apply_preset(preset="fast") == {"FINISHED"}
+    assert s.preset_name() == "fast"
+    cfg = s.to_config()
+    assert (cfg.search.second_search, cfg.search.multiview) == (False, False)
+    assert cfg.search.refiner and cfg.fusion.cross_view and cfg.fusion.propagate
+    s.propagation = False      # a step switched by hand: no preset matches
+    assert s.preset_name() == ""
+    assert bpy.ops.dels.apply_preset(preset="full") == {"FINISHED"}
+    assert s.preset_name() == "full"
+    assert all(getattr(s, prop) for prop in SWITCH_SETTINGS.values())
+    for p in PRESETS:
+        s.apply_preset(p.name)
+        assert s.preset_name() == p.name
+        off = {f for f, prop in SWITCH_SETTINGS.items() if not getattr(s, prop)}
+        assert off == set(p.off), p
+    s.apply_preset("full")

@@ -78,6 +78,26 @@ def test_batch_main_in_process(tmp_path):
     assert batch.main(["--colmap", str(tmp_path / "missing")]) == 1
 
 
+def test_batch_preset_sets_the_steps_and_a_flag_adds_to_it(tmp_path):
+    from dels_blender import batch
+    h.fresh()
+    d = h.synth_scene(tmp_path / "s")
+    bpy.context.scene.dels_settings.propagation = False   # a setting left in the file: the preset sets every step
+    assert batch.main(["--colmap", d["sparse"], "--images", d["images"], "--refs", "view_000.png", "--no-fuse",
+                       "--preset", "fast", "--no-smoothing", *_fast(h.random_weights())]) == 0
+    cfg = h.summary(bpy.data.collections["DELS Reconstruction"])["config"]
+    assert (cfg["search"]["second_search"], cfg["search"]["multiview"], cfg["fusion"]["smooth"]) == (False,) * 3
+    assert cfg["search"]["refiner"] and cfg["fusion"]["propagate"] and cfg["fusion"]["cross_view"]
+    assert batch.main(["--colmap", d["sparse"], "--preset", "nope"]) == 2   # argparse: a usage error
+    # without a preset the file's settings stay, as for every option not given
+    h.fresh()
+    bpy.context.scene.dels_settings.multiview = False
+    assert batch.main(["--colmap", d["sparse"], "--images", d["images"], "--refs", "view_000.png", "--no-fuse",
+                       *_fast(h.random_weights())]) == 0
+    cfg = h.summary(bpy.data.collections["DELS Reconstruction"])["config"]
+    assert cfg["search"]["multiview"] is False and cfg["search"]["second_search"] is True
+
+
 def _blender_cmd(script_args):
     batch = os.path.join(h.ROOT, "dels_blender", "batch.py")
     if h.in_real_blender():

@@ -153,6 +153,11 @@ def test_panels_draw(tmp_path):
             cls.draw(types.SimpleNamespace(layout=_Rec(log)), bpy.context)
             assert log, cls.__name__
     deps.SIMULATE_MISSING.clear()
+    # the preset buttons, the one the settings match pressed
+    log = []
+    panels.VIEW3D_PT_dels_reconstruct.draw(types.SimpleNamespace(layout=_Rec(log)), bpy.context)
+    presets = [(k["text"], k["depress"]) for name, a, k in log if name == "operator" and a[0] == "dels.apply_preset"]
+    assert presets == [("Full", True), ("Fast", False)]
     h.import_synth(tmp_path)
     cam = [o for o in scene.objects if o.type == "CAMERA"][0]
     h.select_only([cam.name])

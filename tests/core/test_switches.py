@@ -47,3 +47,35 @@ def test_the_cli_takes_every_switch():
     from dels_blender.core.cli import build_parser
     args = build_parser().parse_args(["reconstruct", "--colmap", "m", "--out", "o", *(sw.flag for sw in SWITCHES)])
     assert all(getattr(args, sw.dest) for sw in SWITCHES)
+
+
+def test_every_preset_turns_off_switches_only():
+    from dels_blender.core.switches import DEFAULT_PRESET, PRESETS, preset
+    fields = {sw.field for sw in SWITCHES}
+    assert len({p.name for p in PRESETS}) == len(PRESETS)
+    assert preset(DEFAULT_PRESET).off == ()
+    for p in PRESETS:
+        assert set(p.off) <= fields, p
+    with pytest.raises(ValueError, match="unknown preset 'nope'"):
+        preset("nope")
+
+
+def test_the_fast_preset_turns_off_the_second_search_and_the_multiview_matching_alone():
+    ap = argparse.ArgumentParser()
+    add_switches(ap)
+    args = ap.parse_args(["--preset", "fast"])
+    assert SearchOptions(**switched_off(args, "search")) == SearchOptions(second_search=False, multiview=False)
+    assert FusionOptions(**switched_off(args, "fusion")) == FusionOptions()
+    # the default preset is no flag at all; a flag adds to a preset
+    assert switched_off(ap.parse_args(["--preset", "full"]), "search") == switched_off(ap.parse_args([]), "search") == {}
+    args = ap.parse_args(["--preset", "fast", "--no-cross-view"])
+    assert switched_off(args, "search") == {"second_search": False, "multiview": False}
+    assert switched_off(args, "fusion") == {"cross_view": False}
+    with pytest.raises(SystemExit):
+        ap.parse_args(["--preset", "nope"])
+
+
+def test_the_cli_takes_the_preset():
+    from dels_blender.core.cli import build_parser
+    args = build_parser().parse_args(["reconstruct", "--colmap", "m", "--out", "o", "--preset", "fast"])
+    assert switched_off(args, "search") == {"second_search": False, "multiview": False}
