@@ -6,11 +6,9 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 from .core.config import ITERATION_PRESETS, DelsConfig, FusionOptions, SearchOptions
 from .core.switches import PRESETS, SWITCHES, preset
 
-_PRESET_TEXT = {"paper": "Paper (2, 2, 4)", "fast": "Fast", "thorough": "Thorough"}
-
-
-_PRESET_ITEMS = [(k, _PRESET_TEXT.get(k, k.title()), f"Search iterations I0, I1, I2 = {v}")
-                 for k, v in ITERATION_PRESETS.items()]
+# each schedule with its counts in its name ("Fast (1, 1, 3)"), so that it does not read as the steps' Fast preset
+_ITERATION_ITEMS = [(k, f"{k.title()} ({', '.join(map(str, v))})", f"Search iterations I0, I1, I2 = {v}")
+                    for k, v in ITERATION_PRESETS.items()]
 
 
 # the settings property of each core switch (core/switches.py: the option field a command line's --no-... turns off),
@@ -28,8 +26,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Max Image Size", default=640, min=0, max=16384, subtype="PIXEL",
         description="Photos are scaled down so that their longest side is at most this (0: keep)")
     iterations: EnumProperty(
-        name="Iterations", items=_PRESET_ITEMS,
-        default="paper" if "paper" in ITERATION_PRESETS else _PRESET_ITEMS[0][0],
+        name="Iterations", items=_ITERATION_ITEMS,
+        default="paper" if "paper" in ITERATION_PRESETS else _ITERATION_ITEMS[0][0],
         description="How many DELS search iterations run at each pyramid level")
     subpartition: BoolProperty(
         name="Sub-pixel Refinement", default=True,
