@@ -59,9 +59,10 @@ class Preset:
     help: str
 
 
-# the two steps that make most of a map's time (MODEL.md, Sessions 41-42; 2 CPU threads, 640x480): split scenes 0-3
-# within 2 % 55.7 in 59.2 s per map with every step, 52.6 in 18.8 s without them; sun3d_room 28.4 in 60.6 s, 28.0
-# in 19.3 s. Without the multi-view matching alone: 54.1 in 30.8 s and 27.8 in 32.9 s, so no preset of its own
+# the two steps that make most of a map's time (MODEL.md, Sessions 41-42; 2 CPU threads, 640x480): split scenes 0-7
+# within 2 % 62.0 in 59.2 s per map with every step, 59.5 in 16.8 s without them; sun3d_room 28.4 in 60.6 s, 28.0
+# in 19.3 s. Without the multi-view matching alone (scenes 0-3): 54.1 in 30.8 s against 55.7 and 52.6, and on sun3d
+# 27.8 in 32.9 s, so no preset of its own
 PRESETS = (
     Preset("full", (), "every step (the pipeline's default)"),
     Preset("fast", ("second_search", "multiview"),
