@@ -130,11 +130,8 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
 
     def preset_name(self) -> str:
         """The core preset whose steps these settings have, "" where they match none (a step switched by hand)."""
-        on = {sw.field for sw in SWITCHES if getattr(self, SWITCH_SETTINGS[sw.field])}
-        for p in PRESETS:
-            if on == {sw.field for sw in SWITCHES} - set(p.off):
-                return p.name
-        return ""
+        off = {sw.field for sw in SWITCHES if not getattr(self, SWITCH_SETTINGS[sw.field])}
+        return next((p.name for p in PRESETS if off == set(p.off)), "")
 
     def _switches(self, options: str) -> dict:
         """The switchable steps of `options` ("search" or "fusion") as these settings have them."""

@@ -6,6 +6,7 @@ from bpy.props import EnumProperty
 from ..core.switches import DEFAULT_PRESET, PRESETS
 
 _ITEMS = [(p.name, p.name.title(), p.help[0].upper() + p.help[1:]) for p in PRESETS]
+_TOOLTIPS = {name: text for name, _, text in _ITEMS}
 
 
 class DELS_OT_apply_preset(bpy.types.Operator):
@@ -18,7 +19,7 @@ class DELS_OT_apply_preset(bpy.types.Operator):
 
     @classmethod
     def description(cls, context, properties):
-        return dict((k, d) for k, _, d in _ITEMS)[properties.preset]
+        return _TOOLTIPS[properties.preset]
 
     def execute(self, context):
         context.scene.dels_settings.apply_preset(self.preset)
