@@ -147,6 +147,23 @@ def flat_pixels(image: np.ndarray, window: int = 9, levels: float = 1.5) -> np.n
     return np.sqrt(np.maximum(m2 - m * m, 0)) < levels
 
 
+def weak_texture_pixels(seed: int, width: int, height: int, views: int = 5, threshold: float = 8.0) -> np.ndarray:
+    """The reference pixels of synthetic scene `seed` that see a surface of the generator's "weak" texture (one
+    colour varied by 0-6 % at low frequency: where sensor noise and JPEG are all the photos hold, so no matcher can
+    place them but by a prior, MODEL.md Session 43), sky excluded. Two marker renders of the same scene (every
+    random stream is the same): weak albedo 1 and every other 0, then every albedo 0, which leaves the specular
+    highlights to subtract; without noise, blur or JPEG."""
+    from training.synth import make_scene
+
+    def marker(weak_value):
+        return lambda kind, tex: np.full_like(tex, weak_value if kind == "weak" else 0.0)
+    a, b = (make_scene(seed, num_views=views, width=width, height=height, photometric=False,
+                       texture_override=marker(v)).views[0] for v in (1.0, 0.0))
+    diff = a.image.astype(np.float32).mean(-1) - b.image.astype(np.float32).mean(-1)
+    sky = a.sky if a.sky is not None else np.zeros(diff.shape, bool)
+    return (diff > threshold) & (a.depth > 0) & ~sky
+
+
 def gt_at(gt: np.ndarray, shape) -> np.ndarray:
     """Ground-truth depth at the processed resolution (nearest: no mixed depths at edges)."""
     if gt.shape == tuple(shape):
@@ -290,10 +307,12 @@ def synth_as_scene(sc, width: int, height: int):
     return Scene(vs, pairs={vs[0].name: [v.name for v in vs[1:]]})
 
 
-def validation_scenes(n: int, width: int, height: int, views: int = 5, with_sky: bool = False, first: int = 0):
+def validation_scenes(n: int, width: int, height: int, views: int = 5, with_sky: bool = False, first: int = 0,
+                      with_weak: bool = False):
     """n scenes of the fixed validation split from its scene `first` on, as (Scene, {name: depth}), or
     with_sky as (Scene, {name: depth}, {name: sky mask}) (the far sky dome of outdoor scenes: a real
-    surface in the renders, but one no real depth sensor or scan gives ground truth for)."""
+    surface in the renders, but one no real depth sensor or scan gives ground truth for); with_weak (and with_sky)
+    adds {name: weak_texture_pixels} as a fourth item."""
     from training.synth import VALIDATION_SEEDS, make_scene
     for seed in list(VALIDATION_SEEDS)[first:first + n]:
         sc = make_scene(seed, num_views=views, width=width, height=height)
@@ -302,7 +321,11 @@ def validation_scenes(n: int, width: int, height: int, views: int = 5, with_sky:
         gts = {names[0]: sc.views[0].depth}
         if with_sky:
             r = sc.views[0]
-            yield scene, gts, {names[0]: r.sky if r.sky is not None else np.zeros(r.depth.shape, bool)}
+            sky = {names[0]: r.sky if r.sky is not None else np.zeros(r.depth.shape, bool)}
+            if with_weak:
+                yield scene, gts, sky, {names[0]: weak_texture_pixels(seed, width, height, views)}
+            else:
+                yield scene, gts, sky
         else:
             yield scene, gts
 
@@ -379,8 +402,8 @@ def main(argv=None):
         w, h = (int(x) for x in args.val_size.split("x"))
         from dels_blender.core.errors import DelsError
         rows, shares, indices, refused = [], [], [], {}
-        for index, (scene, gts, sky) in enumerate(validation_scenes(args.val, w, h, with_sky=True, first=args.val_first),
-                                                  args.val_first):
+        for index, (scene, gts, sky, weak) in enumerate(
+                validation_scenes(args.val, w, h, with_sky=True, first=args.val_first, with_weak=True), args.val_first):
             # with the cross-view consensus every view is a reference, as a user reconstructs a scene; the first,
             # whose ground truth is the split's, is scored
             cfg = DelsConfig(num_sources=args.num_sources, max_size=0, device=args.device,
@@ -389,7 +412,9 @@ def main(argv=None):
                              refine_cameras=args.refine_cameras)
             flat = {n: flat_pixels(scene.view(n).image) & ~sky[n] for n in gts}
             subsets = {"without_sky": {n: np.where(sky[n], 0, d).astype(d.dtype) for n, d in gts.items()},
-                       "textured": {n: np.where(sky[n] | flat[n], 0, d).astype(d.dtype) for n, d in gts.items()}}
+                       "textured": {n: np.where(sky[n] | flat[n], 0, d).astype(d.dtype) for n, d in gts.items()},
+                       # the surfaces a matcher can place: neither the sky dome nor a weak texture (session 43)
+                       "matchable": {n: np.where(sky[n] | weak[n], 0, d).astype(d.dtype) for n, d in gts.items()}}
             try:
                 rows.append(evaluate_scene(scene, gts, cfg, model=model, betas=betas, gt_subsets=subsets))
             except DelsError as e:
@@ -400,7 +425,7 @@ def main(argv=None):
                 continue
             indices.append(index)
             shares.append({k: float(np.mean([(m[n] & (d > 0)).sum() / max((d > 0).sum(), 1) for n, d in gts.items()]))
-                           for k, m in (("sky_share", sky), ("flat_share", flat))})
+                           for k, m in (("sky_share", sky), ("flat_share", flat), ("weak_share", weak))})
         report["validation"] = summarize(rows)
         report["validation"]["scenes"] = len(rows)
         report["validation"]["first_scene"] = args.val_first
@@ -410,7 +435,8 @@ def main(argv=None):
         report["validation"]["per_scene"] = [
             dict({"scene": i}, **{k: round(r[k], 4) for k in ("ca<2%", "ca<5%", "compl", "F@1%", "src_epi<1px", "src_px_per_2%")},
                  **{k: round(v, 4) for k, v in sh.items()},
-                 **{f"ca<2% {label.replace('_', ' ')}": round(r[label]["ca<2%"], 4) for label in ("without_sky", "textured")})
+                 **{f"ca<2% {label.replace('_', ' ')}": round(r[label]["ca<2%"], 4)
+                    for label in ("without_sky", "textured", "matchable")})
             for i, r, sh in zip(indices, rows, shares)]
     if args.scene:
         scene, gts = load_folder(args.scene)

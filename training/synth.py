@@ -41,7 +41,7 @@ import functools
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Iterator, Optional, Sequence
+from typing import Callable, Iterator, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -1599,7 +1599,8 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
                baseline_range: tuple = (0.02, 0.6), min_overlap: float = 0.4,
                num_objects: Optional[tuple] = None, tex_size: Optional[int] = None,
                photometric: bool = True, shadows: Optional[bool] = None,
-               background: Optional[str] = None, supersample: int = 1) -> SynthScene:
+               background: Optional[str] = None, supersample: int = 1,
+               texture_override: Optional[Callable[[str, np.ndarray], np.ndarray]] = None) -> SynthScene:
     """Render one seeded multi-view scene. View 0 is the reference; views 1.. are its sources.
 
     depth_range: the reference view's depths (all but the sky dome's) lie in this interval
@@ -1618,6 +1619,9 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
     supersample: anti-aliasing of the images: ss x ss rays per pixel, averaged (the depth is
       still the exact depth of the ray through the pixel centre). Costs ~ss^2 in shading; use
       2 or 3 for showcase scenes, 1 (default) for bulk training data.
+    texture_override: for diagnosis, texture_override(kind, texture) replaces each material's texture (of one of
+      _TEX_KINDS, or "sky") after its colour jitter: marker renders that show which pixels see which kind of
+      surface. Every random stream runs as without it, so the geometry, cameras, lights and noise are the same.
     """
     seed = int(seed)
     rng = np.random.default_rng([seed, 0])
@@ -1712,6 +1716,8 @@ def make_scene(seed: int, num_views: int = 5, width: int = 160, height: int = 12
         tex = _make_texture(rng_tex, tex_size, kind)
         if kind != "sky":
             tex = _color_jitter(rng_tex, tex)
+        if texture_override is not None:
+            tex = np.asarray(texture_override(kind, tex), np.float32)
         textures.append(_mipmaps(tex))
     for p in prims:
         for m in p.materials:

@@ -98,6 +98,11 @@ def test_val_cli_reports_each_scene(tmp_path):
         assert 0 <= r["flat_share"] < 1 and r["sky_share"] + r["flat_share"] <= 1
         assert (r["ca<2% textured"] == r["ca<2% without sky"]) == (r["flat_share"] == 0)
     assert "ca<2%" in rep["textured"] and rep["flat_share"] == pytest.approx((a["flat_share"] + b["flat_share"]) / 2, abs=1e-4)
+    # matchable: the sky and the weak-texture surfaces removed
+    for r in (a, b):
+        assert 0 <= r["weak_share"] and r["sky_share"] + r["weak_share"] <= 1
+        assert (r["ca<2% matchable"] == r["ca<2% without sky"]) == (r["weak_share"] == 0)
+    assert "ca<2%" in rep["matchable"] and rep["weak_share"] == pytest.approx((a["weak_share"] + b["weak_share"]) / 2, abs=1e-4)
     # the cross-view consensus (the default) reconstructs each scene's 5 views and scores the first alone
     assert rep["maps"] == 5 and rep["views"] == 1
     ev.main(["--val", "1", "--val-size", "160x128", "--num-sources", "1", "--device", "cpu", "--no-cross-view",
@@ -113,6 +118,22 @@ def test_flat_pixels_are_those_without_signal():
     img[:, 30:] = (rng.random((40, 30, 3)) * 255).astype(np.uint8)   # right half: noise texture
     flat = ev.flat_pixels(img)
     assert flat[:, :25].all() and not flat[:, 35:].any()
+
+
+def test_weak_texture_pixels_are_the_textureless_surfaces():
+    """Split scene 3's ground is one colour (MODEL.md, Session 43): its pixels are weak, and in the noise-free render
+    they are flat where the rest of the image is not; scene 9 has no weak texture, so none."""
+    import numpy as np
+    from training.synth import VALIDATION_SEEDS, make_scene
+    seeds = list(VALIDATION_SEEDS)
+    weak = ev.weak_texture_pixels(seeds[3], 160, 120)
+    clean = make_scene(seeds[3], num_views=5, width=160, height=120, photometric=False).views[0]
+    gt = clean.depth > 0
+    assert 0.45 < weak.sum() / gt.sum() < 0.7 and not (weak & ~gt).any()
+    flat = ev.flat_pixels(clean.image)
+    assert flat[weak].mean() > 0.6 and flat[gt & ~weak].mean() < 0.05
+    assert "weak" not in make_scene(seeds[9], num_views=5, width=160, height=120).info["textures"]
+    assert not ev.weak_texture_pixels(seeds[9], 160, 120).any()
 
 
 def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):

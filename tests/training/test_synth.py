@@ -52,6 +52,21 @@ def test_deterministic():
     assert not np.array_equal(a.views[0].depth, c.views[0].depth)
 
 
+def test_texture_override_changes_the_images_alone():
+    """A marker render (texture_override) is the same scene: the same depth, cameras and sky; an identity
+    override gives the very same images."""
+    plain = make_scene(123, num_views=3, width=96, height=64)
+    same = make_scene(123, num_views=3, width=96, height=64, texture_override=lambda kind, tex: tex)
+    grey = make_scene(123, num_views=3, width=96, height=64, texture_override=lambda kind, tex: np.full_like(tex, 0.5))
+    for p, s, g in zip(plain.views, same.views, grey.views):
+        assert np.array_equal(p.image, s.image)
+        for v in (s, g):
+            assert np.array_equal(p.depth, v.depth) and np.array_equal(p.K, v.K)
+            assert np.array_equal(p.cam_from_world, v.cam_from_world) and np.array_equal(p.sky, v.sky)
+        assert not np.array_equal(p.image, g.image)
+    assert plain.info == grey.info
+
+
 @pytest.mark.parametrize("seed", [0, 4, 7, 12])
 def test_depth_consistent_between_views(scenes, seed):
     """View-0 pixels reprojected into each source agree with the source's depth where visible;
