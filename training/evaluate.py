@@ -11,6 +11,9 @@ Metrics (PEERS.md's definitions, per reference view, averaged with equal weight)
 Per source, before fusion: share of pixels with epipolar error < 1 px and < 3 px (distance in the
 source image between the projections of the estimated and the true depth), and the C-Net's AUC
 for ranking pixels by the γ = 0.6 px criterion.
+The validation split is also scored on subsets of its ground truth: without the sky dome, "textured" (without the sky
+and the image's near-uniform pixels) and "matchable" (without the sky and the generator's weak, one-colour surfaces,
+which the photos hold little or no signal for: weak_texture_pixels).
 """
 from __future__ import annotations
 
@@ -149,8 +152,8 @@ def flat_pixels(image: np.ndarray, window: int = 9, levels: float = 1.5) -> np.n
 
 def weak_texture_pixels(seed: int, width: int, height: int, views: int = 5, threshold: float = 8.0) -> np.ndarray:
     """The reference pixels of synthetic scene `seed` that see a surface of the generator's "weak" texture (one
-    colour varied by 0-6 % at low frequency: where sensor noise and JPEG are all the photos hold, so no matcher can
-    place them but by a prior, MODEL.md Session 43), sky excluded. Two marker renders of the same scene (every
+    colour varied by 0-6 % at low frequency: little but the shading, shadows and edges can be matched there, and where
+    they are all sensor noise and JPEG, only a prior places them; MODEL.md Session 43), sky excluded. Two marker renders of the same scene (every
     random stream is the same): weak albedo 1 and every other 0, then every albedo 0, which leaves the specular
     highlights to subtract; without noise, blur or JPEG."""
     from training.synth import make_scene

@@ -128,6 +128,8 @@ def test_weak_texture_pixels_are_the_textureless_surfaces():
     seeds = list(VALIDATION_SEEDS)
     weak = ev.weak_texture_pixels(seeds[3], 160, 120)
     clean = make_scene(seeds[3], num_views=5, width=160, height=120, photometric=False).views[0]
+    # the noise-free render is the evaluation's scene: the mask lies on its pixels
+    assert np.array_equal(clean.depth, make_scene(seeds[3], num_views=5, width=160, height=120).views[0].depth)
     gt = clean.depth > 0
     assert 0.45 < weak.sum() / gt.sum() < 0.7 and not (weak & ~gt).any()
     flat = ev.flat_pixels(clean.image)
