@@ -15,7 +15,7 @@ _ITERATION_ITEMS = [(k, f"{k.title()} ({', '.join(map(str, v))})", f"Search iter
 # so that the panel's settings and the batch script's flags reach the same options
 SWITCH_SETTINGS = {"subpartition": "subpartition", "refiner": "refiner", "second_search": "second_search",
                    "multiview": "multiview", "propagate": "propagation", "plane_fill": "plane_fill",
-                   "smooth": "plane_smoothing", "cross_view": "cross_view", "coherent": "coherent_fusion"}
+                   "smooth": "plane_smoothing", "weak_fill": "weak_fill", "cross_view": "cross_view", "coherent": "coherent_fusion"}
 
 
 class DELS_PG_settings(bpy.types.PropertyGroup):
@@ -58,6 +58,10 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Smooth Surfaces", default=True,
         description="Give each depth the plane fitted to the depths around it on the same surface, which averages "
                     "the matches' noise and keeps edges; off: each depth as the fill left it")
+    weak_fill: BoolProperty(
+        name="Fill Weak Surfaces", default=True,
+        description="Give a one-colour surface (a plain floor or wall) the plane its shadow edges' depths agree "
+                    "on, where that plane hides nothing in front of it; off: its depths as the matches left them")
     cross_view: BoolProperty(
         name="Cross-View Consensus", default=True,
         description="Check each view's depth against the other reconstructed views' depths seen from it: the "

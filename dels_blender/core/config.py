@@ -79,6 +79,11 @@ class FusionOptions:
     # then each depth takes the plane fitted to its surface's depths around it (plane_smoothing.py, our addition:
     # averages the matches' sub-pixel noise, which short baselines turn into several per cent of depth)
     smooth: bool = True
+    # then each one-colour region whose plane the sources' depths at its shadow edges agree on, and which would hide
+    # none of the confident depths around it, takes that plane where its depths are more than 5 % off it
+    # (weak_surface_fill.py, our addition: on a plain floor or wall the matches form a coherent wrong surface;
+    # MODEL.md, Session 44)
+    weak_fill: bool = True
     # then, with several references, each one's map checked against its neighbours' maps warped into it: the depth
     # most of them agree on wins, averaged over those that agree (cross_view.py, our addition: the neighbours'
     # maps come from pairs the reference never matched; MODEL.md, Session 39)

@@ -22,6 +22,7 @@ from .models import DelsNet
 from .models.propagation import propagate
 from .plane_fill import fill_planes
 from .plane_smoothing import smooth_planes
+from .weak_surface_fill import fill_weak_surfaces
 from .results import PointCloud, ReconstructionResult, ViewResult
 from .scene import Scene, View
 from .view_selection import select_sources
@@ -90,8 +91,8 @@ def fuse_view(net: DelsNet, ref: View, fo, cd: torch.Tensor, cc: torch.Tensor, c
 
 def finish_view(image: np.ndarray, fd: torch.Tensor, fc: torch.Tensor, cand_depth: torch.Tensor,
                 cand_conf: torch.Tensor, fo) -> tuple[torch.Tensor, torch.Tensor]:
-    """A view's last steps after its propagation, where `fo` (FusionOptions) has them: the plane fill, then the
-    plane smoothing. image [H, W, 3] uint8; fd, fc [H, W]; the candidates' depths (0 where none) and confidences
+    """A view's last steps after its propagation, where `fo` (FusionOptions) has them: the plane fill, the plane
+    smoothing, then the weak-surface fill. image [H, W, 3] uint8; fd, fc [H, W]; the candidates' depths (0 where none) and confidences
     [N, H, W] -> depth and confidence [H, W] before the β filter, on fd's device (training.score_propagation
     runs the same on cached fusions)."""
     if fo.plane_fill:
@@ -100,6 +101,10 @@ def finish_view(image: np.ndarray, fd: torch.Tensor, fc: torch.Tensor, cand_dept
         fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
     if fo.smooth:
         fd = smooth_planes(fd, fc)
+    if fo.weak_fill:
+        wd, wc, _ = fill_weak_surfaces(image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
+                                       cand_depth.float().cpu().numpy(), cand_conf.float().cpu().numpy())
+        fd, fc = torch.as_tensor(wd, device=fd.device), torch.as_tensor(wc, device=fc.device)
     return fd, fc
 
 

@@ -43,6 +43,9 @@ SWITCHES = (
     Switch("--no-smoothing", "fusion", "smooth",
            "leave each depth as the fill left it instead of giving it the plane fitted to its surface's depths "
            "around it (which averages the matches' noise)"),
+    Switch("--no-weak-fill", "fusion", "weak_fill",
+           "leave one-colour surfaces (a plain floor or wall) as the matches left them instead of giving them the "
+           "plane their shadow edges' depths agree on where it hides nothing around them"),
     Switch("--no-cross-view", "fusion", "cross_view",
            "leave each reference's depth map as its own search and fusion made it instead of checking it against "
            "the other references' maps warped into it (the depth most of them agree on wins)"),

@@ -79,6 +79,7 @@ def test_reconstruct_outputs(tmp_path):
     assert cfg["fusion"]["plane_fill"] is True       # the default: flat regions take their surroundings' plane
     assert cfg["fusion"]["smooth"] is True           # the default: each depth takes its surface's local plane
     assert cfg["fusion"]["cross_view"] is True       # the default: each view checked against its neighbours' maps
+    assert cfg["fusion"]["weak_fill"] is True        # the default: one-colour surfaces take their shadow edges' plane
     # the default checks the cameras against the photos; Blender's own cameras agree and are kept
     assert cfg["refine_cameras"] == "auto"
     assert summ["camera_refinement"]["agree"] and summ["camera_refinement"]["refined"] == []
