@@ -1,8 +1,9 @@
 """A plane for each one-colour surface the photos give little signal for (a weak texture: a plain floor or wall).
 
 Such a surface keeps one chromaticity across its shadows (a shadow scales the colour), so it is one region of
-constant normalised r, g even where its brightness steps. Its only matchable pixels are those brightness steps (the
-shadow edges and the shading), so the plane is fitted by RANSAC to the sources' confident candidates there. A plane
+constant normalised r, g even where its brightness steps; a region with texture beyond the sensor noise is left to
+the matcher, which can place it. A weak region's only matchable pixels are its brightness steps (the shadow edges and
+the shading), so the plane is fitted by RANSAC to the sources' confident candidates there. A plane
 that explains them is still taken only where it would hide none of the confident depths just around the region: such
 a surface is most often the background, which the objects on it stand in front of (MODEL.md, Session 44). Then the
 region's depths more than 5 % off the plane take the plane's. Unlike the plane fill (`plane_fill.py`, low-gradient
