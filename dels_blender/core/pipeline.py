@@ -95,15 +95,15 @@ def finish_view(image: np.ndarray, fd: torch.Tensor, fc: torch.Tensor, cand_dept
     smoothing, then the weak-surface fill. image [H, W, 3] uint8; fd, fc [H, W]; the candidates' depths (0 where none) and confidences
     [N, H, W] -> depth and confidence [H, W] before the β filter, on fd's device (training.score_propagation
     runs the same on cached fusions)."""
+    # the candidates on the host once, for both fills
+    cand = (cand_depth.float().cpu().numpy(), cand_conf.float().cpu().numpy()) if fo.plane_fill or fo.weak_fill else None
     if fo.plane_fill:
-        pd, pc, _ = fill_planes(image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
-                                cand_depth.float().cpu().numpy(), cand_conf.float().cpu().numpy())
+        pd, pc, _ = fill_planes(image, fd.float().cpu().numpy(), fc.float().cpu().numpy(), *cand)
         fd, fc = torch.as_tensor(pd, device=fd.device), torch.as_tensor(pc, device=fc.device)
     if fo.smooth:
         fd = smooth_planes(fd, fc)
     if fo.weak_fill:
-        wd, wc, _ = fill_weak_surfaces(image, fd.float().cpu().numpy(), fc.float().cpu().numpy(),
-                                       cand_depth.float().cpu().numpy(), cand_conf.float().cpu().numpy())
+        wd, wc, _ = fill_weak_surfaces(image, fd.float().cpu().numpy(), fc.float().cpu().numpy(), *cand)
         fd, fc = torch.as_tensor(wd, device=fd.device), torch.as_tensor(wc, device=fc.device)
     return fd, fc
 

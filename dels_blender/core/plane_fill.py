@@ -74,6 +74,26 @@ def fit_plane(u: np.ndarray, v: np.ndarray, w: np.ndarray, opts: PlaneFillOption
     return p, float(best.mean())
 
 
+def plane_in_region(u: np.ndarray, v: np.ndarray, w: np.ndarray, region_u: np.ndarray, region_v: np.ndarray,
+                    opts: PlaneFillOptions, rng: np.random.Generator):
+    """Evidence points (pixel u, v; inverse depth w) -> (plane (a, b, c), the share of the evidence it explains, its
+    inverse depth at the region's pixels region_u, region_v), or None where the evidence is too little, no plane
+    explains opts.support of it, or the plane passes behind the camera inside the region (not a surface seen there).
+    Above opts.max_samples points, a random subset is fitted."""
+    if len(w) < opts.min_evidence:
+        return None
+    if len(w) > opts.max_samples:
+        i = rng.choice(len(w), opts.max_samples, replace=False)
+        u, v, w = u[i], v[i], w[i]
+    p, share = fit_plane(u, v, w, opts, rng)
+    if p is None or share < opts.support:
+        return None
+    wp = p[0] * region_u + p[1] * region_v + p[2]
+    if (wp <= 0).any():
+        return None
+    return p, share, wp
+
+
 def fill_planes(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray, cand_depth: np.ndarray,
                 cand_confidence: np.ndarray, opts: PlaneFillOptions | None = None, seed: int = 0):
     """image [H, W, 3] uint8, depth and confidence [H, W] (depth 0 = none), the sources' candidate depths
@@ -97,17 +117,10 @@ def fill_planes(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray, ca
         around = cv2.dilate(m.astype(np.uint8), kernel) > 0
         pts = [(uu[k], vv[k], 1.0 / d[k]) for d, c in evidence for k in [around & (d > 0) & (c >= opts.confident)]]
         u, v, w = (np.concatenate(x) for x in zip(*pts))
-        if len(w) < opts.min_evidence:
+        found = plane_in_region(u, v, w, uu[m], vv[m], opts, rng)
+        if found is None:
             continue
-        if len(w) > opts.max_samples:
-            i = rng.choice(len(w), opts.max_samples, replace=False)
-            u, v, w = u[i], v[i], w[i]
-        p, share = fit_plane(u, v, w, opts, rng)
-        if p is None or share < opts.support:
-            continue
-        wp = p[0] * uu[m] + p[1] * vv[m] + p[2]
-        if (wp <= 0).any():
-            continue  # the plane passes behind the camera inside the region: not a surface seen here
+        _, share, wp = found
         dp = (1.0 / wp).astype(depth.dtype)
         cur, cc = depth[m], confidence[m]
         kept = (cur > 0) & (cc >= opts.replace_below)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .plane_fill import PlaneFillOptions, fit_plane
+from .plane_fill import PlaneFillOptions, plane_in_region
 
 
 @dataclass(frozen=True)
@@ -79,19 +79,11 @@ def fill_weak_surfaces(image: np.ndarray, depth: np.ndarray, confidence: np.ndar
         if ring.sum() < opts.min_ring:
             continue
         k, v, u = np.nonzero((cand_depth > 0) & (cand_confidence >= opts.confident) & (m & (magnitude > opts.edge))[None])
-        if len(k) < ransac.min_evidence:
+        found = plane_in_region(u.astype(np.float64), v.astype(np.float64), 1.0 / cand_depth[k, v, u].astype(np.float64),
+                                uu[m], vv[m], ransac, rng)
+        if found is None:
             continue
-        w = 1.0 / cand_depth[k, v, u].astype(np.float64)
-        u, v = u.astype(np.float64), v.astype(np.float64)
-        if len(w) > ransac.max_samples:
-            i = rng.choice(len(w), ransac.max_samples, replace=False)
-            u, v, w = u[i], v[i], w[i]
-        p, share = fit_plane(u, v, w, ransac, rng)
-        if p is None or share < opts.support:
-            continue
-        wp = p[0] * uu[m] + p[1] * vv[m] + p[2]
-        if (wp <= 0).any():
-            continue  # the plane passes behind the camera inside the region: not a surface seen here
+        p, share, wp = found
         ring_w = p[0] * uu[ring] + p[1] * vv[ring] + p[2]
         if (depth[ring] * ring_w > 1 + opts.hidden_tol).mean() > opts.max_hidden:
             continue  # the plane would hide depths around the region that the photos place well
