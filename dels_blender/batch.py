@@ -4,7 +4,7 @@
         (--colmap MODEL_DIR [--images IMAGE_DIR] | --photos PHOTO_DIR) \\
         [--refs a.png,b.png | --refs all] [--blend out.blend] [--ply out.ply] \\
         [--output points|mesh|both] [--max-size 640] [--sources 6] [--iterations paper] \\
-        [--preset full|fast] [--no-subpartition] [--no-refiner] [--no-second-search] [--no-multiview] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--no-weak-fill] [--no-cross-view] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
+        [--preset full|fast] [--no-subpartition] [--no-refiner] [--no-second-search] [--no-multiview] [--no-propagation] [--no-plane-fill] [--no-smoothing] [--no-weak-fill] [--no-edge-select] [--no-cross-view] [--paper-fusion] [--refine-cameras] [--beta 0.1] [--device auto|cpu|cuda] [--weights FILE] \\
         [--threads N]
 
 The bundled sample scene, all views as references (the README's main job):

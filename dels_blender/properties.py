@@ -15,7 +15,8 @@ _ITERATION_ITEMS = [(k, f"{k.title()} ({', '.join(map(str, v))})", f"Search iter
 # so that the panel's settings and the batch script's flags reach the same options
 SWITCH_SETTINGS = {"subpartition": "subpartition", "refiner": "refiner", "second_search": "second_search",
                    "multiview": "multiview", "propagate": "propagation", "plane_fill": "plane_fill",
-                   "smooth": "plane_smoothing", "weak_fill": "weak_fill", "cross_view": "cross_view", "coherent": "coherent_fusion"}
+                   "smooth": "plane_smoothing", "weak_fill": "weak_fill", "edge_select": "edge_selection",
+                   "cross_view": "cross_view", "coherent": "coherent_fusion"}
 
 
 class DELS_PG_settings(bpy.types.PropertyGroup):
@@ -62,6 +63,11 @@ class DELS_PG_settings(bpy.types.PropertyGroup):
         name="Fill Weak Surfaces", default=True,
         description="Give a one-colour surface (a plain floor or wall) the plane its shadow edges' depths agree "
                     "on, where that plane hides nothing in front of it; off: its depths as the matches left them")
+    edge_selection: BoolProperty(
+        name="Sharpen Depth Edges", default=True,
+        description="Next to a depth edge, give each pixel the depth its neighbours of the same colour agree on, "
+                    "among its own and its source photos' estimates (the matcher blurs depth across edges and "
+                    "fills the gaps of fences); off: the depths as the fills left them")
     cross_view: BoolProperty(
         name="Cross-View Consensus", default=True,
         description="Check each view's depth against the other reconstructed views' depths seen from it: the "

@@ -34,10 +34,10 @@ KEYS = ("ca<1%", "ca<2%", "ca<5%")
 
 def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOptions.beta,
                plane_fill: bool = FusionOptions.plane_fill, smooth: bool = FusionOptions.smooth,
-               weak_fill: bool = FusionOptions.weak_fill) -> dict:
+               weak_fill: bool = FusionOptions.weak_fill, edge_select: bool = FusionOptions.edge_select) -> dict:
     """Before / after scores of one fusion; `passes` (default: all of the file's) how many passes run,
-    then the plane fill, the plane smoothing and the weak-surface fill (unless plane_fill / smooth / weak_fill is
-    False), as the pipeline's last round; depths whose confidence is below beta are dropped,
+    then the plane fill, the plane smoothing, the weak-surface fill and the depth-edge selection (unless plane_fill / smooth /
+    weak_fill / edge_select is False), as the pipeline's last round; depths whose confidence is below beta are dropped,
     as the pipeline's β filter does (the fused C-Net confidence, or the plane's where it filled)."""
     s = load_fusion(path)
     b = as_batch([s], device)
@@ -49,7 +49,8 @@ def score_file(net, path: str, device="cpu", passes=None, beta: float = FusionOp
     before = depth_metrics(np.where(conf >= beta, s["depth"], 0), s["gt"])
     depth, conf = finish_view(s["image"], depth[0], torch.from_numpy(conf), torch.from_numpy(s["cand_depth"]),
                               torch.from_numpy(s["cand_confidence"].astype(np.float32)),
-                              FusionOptions(plane_fill=plane_fill, smooth=smooth, weak_fill=weak_fill))
+                              FusionOptions(plane_fill=plane_fill, smooth=smooth, weak_fill=weak_fill,
+                                            edge_select=edge_select))
     depth, conf = depth.cpu().numpy(), conf.cpu().numpy()
     after = depth_metrics(np.where(conf >= beta, depth, 0), s["gt"])
     return {"seed": s["seed"], **{f"before_{k}": round(100 * before[k], 2) for k in KEYS},
@@ -65,6 +66,7 @@ def main(argv=None):
     ap.add_argument("--no-plane-fill", action="store_true", help="score the propagation alone, without the plane fill")
     ap.add_argument("--no-smoothing", action="store_true", help="without the plane smoothing after the fill")
     ap.add_argument("--no-weak-fill", action="store_true", help="without the weak-surface fill after the smoothing")
+    ap.add_argument("--no-edge-select", action="store_true", help="without the depth-edge selection after the weak fill")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
@@ -75,7 +77,7 @@ def main(argv=None):
         sys.exit(f"error: no fusion files match {args.data}")
     net = load_weights(args.weights, args.device).eval()
     rows = [score_file(net, p, args.device, args.passes, args.beta, not args.no_plane_fill,
-                       not args.no_smoothing, not args.no_weak_fill) for p in paths]
+                       not args.no_smoothing, not args.no_weak_fill, not args.no_edge_select) for p in paths]
     for r in rows:
         print(json.dumps(r))
     mean = {k: round(float(np.mean([r[k] for r in rows])), 2) for k in rows[0] if k != "seed"}

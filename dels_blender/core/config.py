@@ -84,6 +84,10 @@ class FusionOptions:
     # (weak_surface_fill.py, our addition: on a plain floor or wall the matches form a coherent wrong surface;
     # MODEL.md, Session 44)
     weak_fill: bool = True
+    # then, near the map's depth edges, each pixel takes the depth its neighbours of the same colour agree on, among
+    # its own and its sources' candidates (edge_selection.py, our addition: the matcher fattens the foreground into
+    # the background and fills a fence's gaps with its bars; MODEL.md, Session 45)
+    edge_select: bool = True
     # then, with several references, each one's map checked against its neighbours' maps warped into it: the depth
     # most of them agree on wins, averaged over those that agree (cross_view.py, our addition: the neighbours'
     # maps come from pairs the reference never matched; MODEL.md, Session 39)

@@ -23,6 +23,7 @@ from .models.propagation import propagate
 from .plane_fill import fill_planes
 from .plane_smoothing import smooth_planes
 from .weak_surface_fill import fill_weak_surfaces
+from .edge_selection import select_at_edges
 from .results import PointCloud, ReconstructionResult, ViewResult
 from .scene import Scene, View
 from .view_selection import select_sources
@@ -76,25 +77,26 @@ def _views_used(scene: Scene, refs: list[str], num_sources: int) -> Scene:
 
 
 def fuse_view(net: DelsNet, ref: View, fo, cd: torch.Tensor, cc: torch.Tensor, cdd: torch.Tensor,
-              cv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+              cv: torch.Tensor, last: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """One reference's candidates [N, H, W] -> its depth and confidence [H, W] before the β filter, on the
-    candidates' device: the per-view fusion, then the propagation, the plane fill and the plane smoothing where
-    `fo` (FusionOptions) has them."""
+    candidates' device: the per-view fusion, then the propagation and `finish_view`'s steps where `fo`
+    (FusionOptions) has them; last=False for a round that another follows."""
     fd, fc = fuse_with_options(cd, cc, cdd, cv, fo)
     if fo.propagate and net.propagation is not None:
         # the depth only: the net's own confidence is too sure of the depths it spreads into
         # textureless background (MODEL.md, Session 21), so the C-Net's fused one stays the β filter's
         fd = propagate(net.propagation_passes(), image_tensor(ref, cd.device), fd[None], fc[None],
                        cd[None], cv[None], cc[None])[0][0]
-    return finish_view(ref.image, fd, fc, torch.where(cv, cd, torch.zeros_like(cd)), cc, fo)
+    return finish_view(ref.image, fd, fc, torch.where(cv, cd, torch.zeros_like(cd)), cc, fo, last)
 
 
 def finish_view(image: np.ndarray, fd: torch.Tensor, fc: torch.Tensor, cand_depth: torch.Tensor,
-                cand_conf: torch.Tensor, fo) -> tuple[torch.Tensor, torch.Tensor]:
+                cand_conf: torch.Tensor, fo, last: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """A view's last steps after its propagation, where `fo` (FusionOptions) has them: the plane fill, the plane
-    smoothing, then the weak-surface fill. image [H, W, 3] uint8; fd, fc [H, W]; the candidates' depths (0 where none) and confidences
-    [N, H, W] -> depth and confidence [H, W] before the β filter, on fd's device (training.score_propagation
-    runs the same on cached fusions)."""
+    smoothing, the weak-surface fill, then, in the last round only (`last`), the depth-edge selection (in the first
+    round of the second search too, it cost split scene 3 eight points: MODEL.md, Session 45). image [H, W, 3] uint8;
+    fd, fc [H, W]; the candidates' depths (0 where none) and confidences [N, H, W] -> depth and confidence [H, W]
+    before the β filter, on fd's device (training.score_propagation runs the same on cached fusions)."""
     # the candidates on the host once, for both fills
     cand = (cand_depth.float().cpu().numpy(), cand_conf.float().cpu().numpy()) if fo.plane_fill or fo.weak_fill else None
     if fo.plane_fill:
@@ -105,6 +107,8 @@ def finish_view(image: np.ndarray, fd: torch.Tensor, fc: torch.Tensor, cand_dept
     if fo.weak_fill:
         wd, wc, _ = fill_weak_surfaces(image, fd.float().cpu().numpy(), fc.float().cpu().numpy(), *cand)
         fd, fc = torch.as_tensor(wd, device=fd.device), torch.as_tensor(wc, device=fc.device)
+    if fo.edge_select and last:
+        fd, _ = select_at_edges(torch.from_numpy(image), fd, fc, cand_depth.to(fd.device), cand_conf.to(fd.device))
     return fd, fc
 
 
@@ -262,7 +266,7 @@ def reconstruct(scene: Scene, config: DelsConfig,
                 # (not instead: alone, the sources' errors become alike and the fusion loses more than they
                 # gain; MODEL.md, Session 29)
                 cands = tuple(torch.cat(x) for x in zip(cands, search_sources(lines, multiview=True)))
-            fd, fc = fuse_view(net, ref, config.fusion, *cands)
+            fd, fc = fuse_view(net, ref, config.fusion, *cands, last=not opts.second_search)
             if opts.second_search:
                 # the first round's depth map (before the β filter, so no run's β changes it) as each
                 # pixel's start; each source's pixel keeps the more confident of its two estimates

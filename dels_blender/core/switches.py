@@ -46,6 +46,9 @@ SWITCHES = (
     Switch("--no-weak-fill", "fusion", "weak_fill",
            "leave one-colour surfaces (a plain floor or wall) as the matches left them instead of giving them the "
            "plane their shadow edges' depths agree on where it hides nothing around them"),
+    Switch("--no-edge-select", "fusion", "edge_select",
+           "leave the pixels next to depth edges as the fills left them instead of giving each the depth, among its "
+           "own and its sources' candidates, that its neighbours of the same colour agree on"),
     Switch("--no-cross-view", "fusion", "cross_view",
            "leave each reference's depth map as its own search and fusion made it instead of checking it against "
            "the other references' maps warped into it (the depth most of them agree on wins)"),

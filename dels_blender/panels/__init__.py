@@ -63,6 +63,7 @@ class VIEW3D_PT_dels_reconstruct(_DelsPanel, bpy.types.Panel):
         col.prop(s, "plane_fill")
         col.prop(s, "plane_smoothing")
         col.prop(s, "weak_fill")
+        col.prop(s, "edge_selection")
         col.prop(s, "cross_view")
         col.prop(s, "refine_cameras")
         if s.refine_cameras != "OFF" and not deps.have("pycolmap"):

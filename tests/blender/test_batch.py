@@ -55,7 +55,7 @@ def test_batch_main_in_process(tmp_path):
     blend, ply = str(tmp_path / "out" / "r.blend"), str(tmp_path / "out" / "r.ply")
     code = batch.main(["--colmap", d["sparse"], "--images", d["images"],
                        "--refs", "view_000.png,view_002", "--blend", blend, "--ply", ply,
-                       "--output", "both", "--no-subpartition", "--no-refiner", "--no-second-search", "--no-multiview", "--no-propagation", "--no-plane-fill", "--no-smoothing", "--no-weak-fill", "--no-cross-view", "--paper-fusion", *_fast(h.random_weights())])
+                       "--output", "both", "--no-subpartition", "--no-refiner", "--no-second-search", "--no-multiview", "--no-propagation", "--no-plane-fill", "--no-smoothing", "--no-weak-fill", "--no-edge-select", "--no-cross-view", "--paper-fusion", *_fast(h.random_weights())])
     assert code == 0
     coll = bpy.data.collections["DELS Reconstruction"]
     summ = h.summary(coll)
@@ -70,6 +70,7 @@ def test_batch_main_in_process(tmp_path):
     assert summ["config"]["fusion"]["smooth"] is False
     assert summ["config"]["fusion"]["cross_view"] is False
     assert summ["config"]["fusion"]["weak_fill"] is False
+    assert summ["config"]["fusion"]["edge_select"] is False
     n, head = _ply_vertex_count(ply)
     # the .ply holds the fused cloud when there is one, else all the per-view points
     expect = summ["fused_points"] or sum(summ["points_per_view"].values())

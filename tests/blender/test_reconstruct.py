@@ -80,6 +80,7 @@ def test_reconstruct_outputs(tmp_path):
     assert cfg["fusion"]["smooth"] is True           # the default: each depth takes its surface's local plane
     assert cfg["fusion"]["cross_view"] is True       # the default: each view checked against its neighbours' maps
     assert cfg["fusion"]["weak_fill"] is True        # the default: one-colour surfaces take their shadow edges' plane
+    assert cfg["fusion"]["edge_select"] is True      # the default: pixels next to depth edges take their colour's depth
     # the default checks the cameras against the photos; Blender's own cameras agree and are kept
     assert cfg["refine_cameras"] == "auto"
     assert summ["camera_refinement"]["agree"] and summ["camera_refinement"]["refined"] == []

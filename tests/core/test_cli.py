@@ -69,12 +69,12 @@ def test_refs_option_limits_the_references(scene_dir, weights, tmp_path):
 
 def test_no_subpartition_no_refiner_and_paper_fusion_reach_the_job(scene_dir, weights, tmp_path):
     """--no-subpartition, --no-refiner, --no-second-search and --no-multiview reach the search, --paper-fusion, --no-propagation,
-    --no-plane-fill, --no-smoothing, --no-weak-fill and --no-cross-view the fusion (the summary records the configuration the job ran)."""
+    --no-plane-fill, --no-smoothing, --no-weak-fill, --no-edge-select and --no-cross-view the fusion (the summary records the configuration the job ran)."""
     names = sorted(os.listdir(os.path.join(scene_dir, "images")))
     search, fusion = {}, {}
     for flag in ((), ("--no-subpartition",), ("--no-refiner",), ("--paper-fusion",), ("--no-propagation",),
                  ("--no-plane-fill",), ("--no-smoothing",), ("--no-second-search",),
-                 ("--no-multiview",), ("--no-weak-fill",), ("--no-cross-view",)):
+                 ("--no-multiview",), ("--no-weak-fill",), ("--no-edge-select",), ("--no-cross-view",)):
         out = str(tmp_path / f"out{'_'.join(flag)}")
         r = cli("--colmap", os.path.join(scene_dir, "sparse"), "--images", os.path.join(scene_dir, "images"),
                 "--out", out, "--refs", names[0], "--num-sources", "1", "--weights", weights, "--no-fuse", *flag)
@@ -100,6 +100,8 @@ def test_no_subpartition_no_refiner_and_paper_fusion_reach_the_job(scene_dir, we
     assert fusion[("--no-cross-view",)]["smooth"] is True
     assert fusion[()]["weak_fill"] is True and fusion[("--no-weak-fill",)]["weak_fill"] is False
     assert fusion[("--no-weak-fill",)]["smooth"] is True
+    assert fusion[()]["edge_select"] is True and fusion[("--no-edge-select",)]["edge_select"] is False
+    assert fusion[("--no-edge-select",)]["weak_fill"] is True
 
 
 def test_refine_cameras_writes_the_refined_model(weights, tmp_path):

@@ -97,7 +97,7 @@ def test_pipeline_fuses_each_view_by_its_fusion_options(tmp_path):
     net = DelsNet().eval()
     base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
                       search=SearchOptions(iterations=(1, 1, 2)),
-                      fusion=FusionOptions(beta=0.0, fuse_all=False, smooth=False))
+                      fusion=FusionOptions(beta=0.0, fuse_all=False, smooth=False, edge_select=False))
     fused = {}
     for coherent in (True, False):
         cfg = dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, coherent=coherent))
@@ -133,7 +133,7 @@ def test_pipeline_propagates_each_fused_view_where_the_weights_have_the_net():
     # one search: a second one would start from the propagated map in one run and the fused one in the other
     base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
                       search=SearchOptions(iterations=(1, 1, 2), second_search=False),
-                      fusion=FusionOptions(beta=0.0, fuse_all=False, smooth=False))
+                      fusion=FusionOptions(beta=0.0, fuse_all=False, smooth=False, edge_select=False))
     off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, propagate=False)),
                       model=net, keep_candidates=True).views[0]
     on = reconstruct(scene, base, model=net).views[0]
@@ -164,7 +164,7 @@ def test_pipeline_smooths_each_view_last_where_the_options_say_so():
     # one search: a second one would start from the smoothed map in one run and the rough one in the other
     base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
                       search=SearchOptions(iterations=(1, 1, 2), second_search=False),
-                      fusion=FusionOptions(beta=0.0, fuse_all=False))
+                      fusion=FusionOptions(beta=0.0, fuse_all=False, edge_select=False))
     on = reconstruct(scene, base, model=net).views[0]
     off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, smooth=False)),
                       model=net).views[0]
@@ -172,6 +172,38 @@ def test_pipeline_smooths_each_view_last_where_the_options_say_so():
     assert np.allclose(on.depth, expect, rtol=1e-5) and np.array_equal(on.confidence, off.confidence)
     assert not np.allclose(on.depth, off.depth, rtol=1e-3)
     assert ((on.depth > 0) == (off.depth > 0)).all()
+
+
+def test_pipeline_selects_at_depth_edges_in_the_last_round_only():
+    """FusionOptions(edge_select=True), the default, gives the last round's map select_at_edges of the map it has
+    without it (the view's image, confidence and candidates its other inputs), under the same confidence; a round that
+    another follows (finish_view's last=False) leaves it out."""
+    import dataclasses
+    from dels_blender.core.config import DelsConfig, SearchOptions
+    from dels_blender.core.edge_selection import select_at_edges
+    from dels_blender.core.models import DelsNet
+    from dels_blender.core.pipeline import finish_view, reconstruct
+    from training.evaluate import validation_scenes
+    assert FusionOptions().edge_select
+    scene, gts = next(validation_scenes(1, 96, 72))
+    torch.manual_seed(0)
+    net = DelsNet().eval()
+    # one search, so that its round is the last
+    base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
+                      search=SearchOptions(iterations=(1, 1, 2), second_search=False),
+                      fusion=FusionOptions(beta=0.0, fuse_all=False))
+    on = reconstruct(scene, base, model=net).views[0]
+    off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, edge_select=False)),
+                      model=net, keep_candidates=True).views[0]
+    st = lambda k: torch.stack([torch.from_numpy(c[k]) for c in off.candidates])  # noqa: E731
+    expect, changed = select_at_edges(torch.from_numpy(off.image), torch.from_numpy(off.depth),
+                                      torch.from_numpy(off.confidence), st("depth"), st("confidence"))
+    assert changed > 0, "random weights give edges to select at: a weak test otherwise"
+    assert np.allclose(on.depth, expect.numpy()) and np.array_equal(on.confidence, off.confidence)
+    fo = FusionOptions(plane_fill=False, smooth=False, weak_fill=False)
+    args = (off.image, torch.from_numpy(off.depth), torch.from_numpy(off.confidence), st("depth"), st("confidence"), fo)
+    assert torch.equal(finish_view(*args, last=False)[0], torch.from_numpy(off.depth))
+    assert torch.allclose(finish_view(*args)[0], expect)
 
 
 def _plane_views(n=3, W=64, H=48):

@@ -173,7 +173,8 @@ def test_the_pipeline_adds_each_source_s_multi_view_candidate_to_its_pair_s_wher
     net = DelsNet().eval()
     cfg = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1, refine_cameras="off",
                      search=SearchOptions(iterations=(1, 1, 1)),
-                     fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False, smooth=False))
+                     fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False, smooth=False,
+                                          edge_select=False))
     seen, ticks = [], []
     real = pipeline.estimate_depth
 

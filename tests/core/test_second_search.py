@@ -43,7 +43,9 @@ def test_the_second_search_starts_at_the_first_depth_map_and_keeps_the_more_conf
     net = DelsNet().eval()
     one = DelsConfig(num_sources=2, max_size=0, device="cpu", refs=list(gts), threads=1, refine_cameras="off",
                      search=SearchOptions(iterations=(1, 1, 2), second_search=False, multiview=False),
-                     fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False))
+                     # no depth-edge selection: it runs in the last round only, so a one-round job's map has it and
+                     # the first round of two does not
+                     fusion=FusionOptions(beta=0.0, fuse_all=False, propagate=False, plane_fill=False, edge_select=False))
     first = pipeline.reconstruct(scene, one, model=net, keep_candidates=True)
     starts, ticks = [], []
     real = pipeline.level_lines

@@ -154,7 +154,7 @@ def test_a_ground_truth_subset_scores_as_that_ground_truth(sample):
 
 def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path):
     """--sample --iterations, --no-second-search and --no-multiview reach the search, --paper-fusion, --no-plane-fill,
-    --no-smoothing, --no-weak-fill and --no-cross-view the fusion and
+    --no-smoothing, --no-weak-fill, --no-edge-select and --no-cross-view the fusion and
     --refine-cameras the cameras, and only the default search, fusion and cameras may rewrite the shipped claim
     (sample_metrics.json); the scoring itself is replaced here, the plumbing is real."""
     from dels_blender.core.config import ITERATION_PRESETS
@@ -162,10 +162,11 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     seen = []
 
     def fake_sample(model=None, betas=(), search=None, weights=None, coherent=True, refine_cameras=None, propagate=True,
-                    plane_fill=True, smooth=True, cross_view=True, weak_fill=True):
+                    plane_fill=True, smooth=True, cross_view=True, weak_fill=True, edge_select=True):
         seen.append((search.iterations, coherent, refine_cameras, plane_fill) + (() if search.second_search else ("one",))
                     + (() if smooth else ("rough",)) + (() if search.multiview else ("pairs",))
-                    + (() if cross_view else ("alone",)) + (() if weak_fill else ("unfilled",)))
+                    + (() if cross_view else ("alone",)) + (() if weak_fill else ("unfilled",))
+                    + (() if edge_select else ("blurred",)))
         assert propagate
         return {"ca<2%": 0.5}
 
@@ -189,6 +190,8 @@ def test_sample_cli_passes_the_search_and_keeps_the_claim(monkeypatch, tmp_path)
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "alone") and claim.read_text() == "{}"
     ev.main(["--sample", "--no-weak-fill"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "unfilled") and claim.read_text() == "{}"
+    ev.main(["--sample", "--no-edge-select"])
+    assert seen[-1] == (ITERATION_PRESETS["paper"], True, "auto", True, "blurred") and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras"])
     assert seen[-1] == (ITERATION_PRESETS["paper"], True, "on", True) and claim.read_text() == "{}"
     ev.main(["--sample", "--refine-cameras", "off"])

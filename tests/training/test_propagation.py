@@ -237,7 +237,8 @@ def test_the_split_s_cached_fusions_score_a_propagation_net(tmp_path, capsys):
         assert score_propagation.main(["--weights", w, "--data", str(data / "val_*.npz"), "--threads", "1", *extra]) is None
         return json.loads(capsys.readouterr().out.splitlines()[-1])
 
-    none, moved, unfiltered = score("--passes", "0", "--no-plane-fill", "--no-smoothing"), score(), score("--beta", "0")
+    none, moved, unfiltered = (score("--passes", "0", "--no-plane-fill", "--no-smoothing", "--no-edge-select"), score(),
+                               score("--beta", "0"))
     assert none["files"] == 1 and all(none[k] == none[f"before_{k}"] for k in score_propagation.KEYS)
     assert moved["before_ca<2%"] == none["before_ca<2%"] and moved["ca<5%"] != none["ca<5%"]
     assert unfiltered["before_ca<5%"] >= moved["before_ca<5%"] and unfiltered["before_ca<5%"] > 0
@@ -247,7 +248,8 @@ def test_a_scene_folder_s_fusions_score_the_shipped_propagation_plane_fill_and_s
     """fusion_cache --scene caches a folder with ground truth (the bundled sample) as scene_NN.npz, the raw
     fused maps (no propagation, no plane fill: the cache is what they start from), and score_propagation
     scores the shipped file on them: its propagation and the plane fill each gain within 2 %, and the fill
-    never loses a pixel within 2 % (it fills only what the β filter drops); the plane smoothing after it gains too."""
+    never loses a pixel within 2 % (it fills only what the β filter drops); the plane smoothing after it gains too,
+    and so does the depth-edge selection last."""
     from training import score_propagation
     sample = os.path.join(os.path.dirname(__file__), "..", "..", "dels_blender", "samples", "synth_room")
     data = tmp_path / "sample"
@@ -263,10 +265,14 @@ def test_a_scene_folder_s_fusions_score_the_shipped_propagation_plane_fill_and_s
         rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
         return rows[:-1], rows[-1]
 
-    (per_file, propagated), (per_file_filled, filled) = score("--no-plane-fill", "--no-smoothing"), score("--no-smoothing")
+    (per_file, propagated), (per_file_filled, filled) = (score("--no-plane-fill", "--no-smoothing", "--no-edge-select"),
+                                                         score("--no-smoothing", "--no-edge-select"))
     assert propagated["ca<2%"] > propagated["before_ca<2%"] + 1
     assert filled["ca<2%"] > propagated["ca<2%"] + 1
     assert all(b["ca<2%"] >= a["ca<2%"] for a, b in zip(per_file, per_file_filled))
     # and the plane smoothing after the fill (the pipeline's default) gains within 1 % and 2 % on the sample as well
-    _, smoothed = score()
+    _, smoothed = score("--no-edge-select")
     assert smoothed["ca<1%"] > filled["ca<1%"] + 1 and smoothed["ca<2%"] > filled["ca<2%"]
+    # and the depth-edge selection last (the default) gains within 2 % on it too
+    _, selected = score()
+    assert selected["ca<2%"] > smoothed["ca<2%"]
