@@ -148,23 +148,30 @@ def test_pipeline_propagates_each_fused_view_where_the_weights_have_the_net():
     assert ((on.depth > 0) == (off.depth > 0)).all()
 
 
+def _one_round_job(**fusion):
+    """A 96x72 split scene, random weights and a one-search job on it (its one round the last) with `fusion`'s
+    FusionOptions beside beta 0 and no multi-view fusion."""
+    from dels_blender.core.config import DelsConfig, SearchOptions
+    from dels_blender.core.models import DelsNet
+    from training.evaluate import validation_scenes
+    scene, gts = next(validation_scenes(1, 96, 72))
+    torch.manual_seed(0)
+    net = DelsNet().eval()
+    base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
+                      search=SearchOptions(iterations=(1, 1, 2), second_search=False),
+                      fusion=FusionOptions(beta=0.0, fuse_all=False, **fusion))
+    return scene, net, base
+
+
 def test_pipeline_smooths_each_view_last_where_the_options_say_so():
     """FusionOptions(smooth=True), the default, gives each view smooth_planes of the depth it has without it, under
     the same confidence; smooth=False leaves that depth as it is."""
     import dataclasses
-    from dels_blender.core.config import DelsConfig, SearchOptions
-    from dels_blender.core.models import DelsNet
     from dels_blender.core.pipeline import reconstruct
     from dels_blender.core.plane_smoothing import smooth_planes
-    from training.evaluate import validation_scenes
     assert FusionOptions().smooth
-    scene, gts = next(validation_scenes(1, 96, 72))
-    torch.manual_seed(0)
-    net = DelsNet().eval()
     # one search: a second one would start from the smoothed map in one run and the rough one in the other
-    base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
-                      search=SearchOptions(iterations=(1, 1, 2), second_search=False),
-                      fusion=FusionOptions(beta=0.0, fuse_all=False, edge_select=False))
+    scene, net, base = _one_round_job(edge_select=False)
     on = reconstruct(scene, base, model=net).views[0]
     off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, smooth=False)),
                       model=net).views[0]
@@ -179,19 +186,10 @@ def test_pipeline_selects_at_depth_edges_in_the_last_round_only():
     without it (the view's image, confidence and candidates its other inputs), under the same confidence; a round that
     another follows (finish_view's last=False) leaves it out."""
     import dataclasses
-    from dels_blender.core.config import DelsConfig, SearchOptions
     from dels_blender.core.edge_selection import select_at_edges
-    from dels_blender.core.models import DelsNet
     from dels_blender.core.pipeline import finish_view, reconstruct
-    from training.evaluate import validation_scenes
     assert FusionOptions().edge_select
-    scene, gts = next(validation_scenes(1, 96, 72))
-    torch.manual_seed(0)
-    net = DelsNet().eval()
-    # one search, so that its round is the last
-    base = DelsConfig(num_sources=3, max_size=0, device="cpu", refs=list(gts), threads=1,
-                      search=SearchOptions(iterations=(1, 1, 2), second_search=False),
-                      fusion=FusionOptions(beta=0.0, fuse_all=False))
+    scene, net, base = _one_round_job()   # one search, so that its round is the last
     on = reconstruct(scene, base, model=net).views[0]
     off = reconstruct(scene, dataclasses.replace(base, fusion=dataclasses.replace(base.fusion, edge_select=False)),
                       model=net, keep_candidates=True).views[0]
