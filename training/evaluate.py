@@ -340,21 +340,17 @@ SAMPLE_METRICS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
                               "weights", "sample_metrics.json")
 
 
-def evaluate_sample(weights=None, model=None, betas=(), search=None, coherent=True,
-                    refine_cameras=None, propagate=True, plane_fill=True, smooth=True, cross_view=True,
-                    weak_fill=True, edge_select=True) -> dict:
+def evaluate_sample(weights=None, model=None, betas=(), search=None, refine_cameras=None, **steps: bool) -> dict:
     """The bundled sample scene under a fixed protocol (all views as references, 4 sources, 320 px);
-    `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it,
-    coherent=False the paper's per-view fusion rule, propagate=False the fusion without the propagation net,
-    plane_fill=False without the plane fill, smooth=False without the plane smoothing, weak_fill=False without the
-    weak-surface fill, edge_select=False without the depth-edge selection, cross_view=False without the cross-view consensus, refine_cameras the camera refinement mode (None: the pipeline's default)."""
+    `search` (default: the paper's SearchOptions) lets a run try other iteration counts on it, `steps` switch the
+    fusion's steps by their FusionOptions field (core/switches.py's `switched_off` gives them: weak_fill=False
+    without the weak-surface fill, coherent=False the paper's per-view fusion rule, ...), refine_cameras the camera
+    refinement mode (None: the pipeline's default)."""
     from dels_blender.core.config import DelsConfig, FusionOptions, SearchOptions
     scene, gts = load_folder(SAMPLE)
     cfg = DelsConfig(num_sources=SAMPLE_PROTOCOL["num_sources"], max_size=SAMPLE_PROTOCOL["max_size"],
                      device="cpu", weights=weights, refs=list(gts), search=search or SearchOptions(),
-                     fusion=FusionOptions(fuse_all=False, coherent=coherent, propagate=propagate, plane_fill=plane_fill,
-                                          smooth=smooth, cross_view=cross_view, weak_fill=weak_fill,
-                                          edge_select=edge_select),
+                     fusion=FusionOptions(fuse_all=False, **steps),
                      refine_cameras=DelsConfig().refine_cameras if refine_cameras is None else refine_cameras)
     return evaluate_scene(scene, gts, cfg, model=model, betas=betas)
 
@@ -401,7 +397,8 @@ def main(argv=None):
     search = SearchOptions(iterations=args.iterations, multiview_all_scales=not args.multiview_top_scale,
                            **switched_off(args, "search"))
     model = load_weights(args.weights, "cpu")
-    fusion = FusionOptions(beta=args.beta, fuse_all=False, **switched_off(args, "fusion"))
+    fusion_off = switched_off(args, "fusion")
+    fusion = FusionOptions(beta=args.beta, fuse_all=False, **fusion_off)
     report = {}
     if args.val:
         w, h = (int(x) for x in args.val_size.split("x"))
@@ -456,16 +453,12 @@ def main(argv=None):
             report[os.path.basename(os.path.normpath(args.scene))] = evaluate_scene(
                 scene, gts, cfg, previews=args.previews, model=model, betas=betas)
     if args.sample:
-        report["sample"] = evaluate_sample(model=model, betas=betas, search=search, coherent=fusion.coherent,
-                                           refine_cameras=args.refine_cameras, propagate=fusion.propagate,
-                                           plane_fill=fusion.plane_fill, smooth=fusion.smooth,
-                                           cross_view=fusion.cross_view, weak_fill=fusion.weak_fill,
-                                           edge_select=fusion.edge_select)
-        # the shipped claim is written only for the shipped weights under the default search, fusion
-        # and cameras
-        if (not args.weights and search == SearchOptions() and fusion.coherent == FusionOptions().coherent
-                and fusion.propagate and fusion.plane_fill and fusion.smooth and fusion.cross_view and fusion.weak_fill
-                and fusion.edge_select and args.refine_cameras == DelsConfig().refine_cameras):
+        report["sample"] = evaluate_sample(model=model, betas=betas, search=search,
+                                           refine_cameras=args.refine_cameras, **fusion_off)
+        # the shipped claim is written only for the shipped weights under the default search, fusion (no step
+        # switched off) and cameras
+        if (not args.weights and search == SearchOptions() and not fusion_off
+                and args.refine_cameras == DelsConfig().refine_cameras):
             keep = {k: round(float(v), 4) for k, v in report["sample"].items() if k in
                     ("AbsRel", "ca<1%", "ca<2%", "ca<5%", "ca<10%", "compl", "src_epi<1px", "src_epi<3px", "src_auc")}
             with open(SAMPLE_METRICS, "w") as f:
